@@ -1,0 +1,45 @@
+# arm_ros: set-up, demo and tests. `make demo` and `make test` do all set-up on a fresh machine;
+# re-running them re-installs nothing unless requirements.txt, setup.py or the messages changed.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+BUILD := build
+MSG_PKG := msg_schemas/arm_ros_msgs
+MSG_SRC := $(MSG_PKG)/CMakeLists.txt $(MSG_PKG)/package.xml $(wildcard $(MSG_PKG)/msg/*.msg)
+
+.PHONY: venv demo test bench clean
+
+venv: $(VENV)/.pkg-stamp
+
+$(VENV)/.deps-stamp: requirements.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	touch $@
+
+# The interface package: ament_cmake + rosidl, built against the ROS wheels and installed into the venv.
+$(VENV)/.msgs-stamp: $(VENV)/.deps-stamp $(MSG_SRC)
+	rm -rf $(BUILD)/arm_ros_msgs && mkdir -p $(BUILD)/arm_ros_msgs
+	source $(VENV)/bin/activate && cd $(BUILD)/arm_ros_msgs && \
+	  cmake ../../$(MSG_PKG) -DCMAKE_INSTALL_PREFIX=$(abspath $(VENV)) -DCMAKE_PREFIX_PATH=$(abspath $(VENV)) \
+	    -DPython3_EXECUTABLE=$(abspath $(PY)) -DBUILD_TESTING=OFF > cmake.log && \
+	  $(MAKE) -j2 > make.log && $(MAKE) install > install.log
+	$(PY) -c "from arm_ros_msgs.msg import ArmReward, InterventionEvent"
+	touch $@
+
+$(VENV)/.pkg-stamp: $(VENV)/.msgs-stamp setup.py package.xml
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	touch $@
+
+demo: venv
+	$(VENV)/bin/arm demo
+
+test: venv
+	$(PY) -m pytest -q test
+
+bench: venv
+	$(PY) bench/io_bench.py
+
+clean:
+	rm -rf $(BUILD) $(VENV)

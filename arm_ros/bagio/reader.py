@@ -1,0 +1,260 @@
+"""Read ALOHA episodes from rosbag2 directories (sqlite3 or MCAP storage) and standalone .mcap files.
+
+Each 1 Hz tick reads only the messages of the last `max_age_s` (the storages' time indexes seek
+there) and decodes only the one message per stream that the sampler picks.
+"""
+from __future__ import annotations
+
+import logging
+import struct
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import Reader
+
+from arm_ros.bagio.images import decode_image
+from arm_ros.bagio.recover import SalvagedBag, salvage
+from arm_ros.bagio.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, typestore
+from arm_ros.episode import (
+    NS,
+    STAMP_SOURCES,
+    Record,
+    Tick,
+    assemble_state,
+    header_stamp_ns,
+    max_age_ns,
+    pick_latest,
+    seconds,
+    tick_times,
+)
+from arm_ros.errors import ArmError, BagError, StateError
+from arm_ros.presets import CAMERAS, Preset
+
+log = logging.getLogger("arm_ros.bag")
+
+# What a damaged bag raises while being read: rosbags' own errors plus the storages' low-level ones.
+_READ_ERRORS = (Exception,)
+
+
+def find_bags(paths: Iterable[str | Path]) -> list[Path]:
+    """Expand PATHs into bags: rosbag2 directories, .mcap files, and folders holding either."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise BagError(f"{p}: no such file or directory")
+        if p.is_file():
+            if p.suffix not in (".mcap", ".db3"):
+                raise BagError(f"{p}: not a bag (expected a rosbag2 directory or a .mcap file)")
+            found.append(p)
+        elif (p / "metadata.yaml").is_file() or any(p.glob("*.db3")):  # no metadata: recorder was killed
+            found.append(p)
+        else:  # a folder of bags: take .mcap files and bag directories, ignore anything else
+            for child in sorted(p.iterdir()):
+                if child.is_dir():
+                    found.extend(find_bags([child]))
+                elif child.suffix == ".mcap":
+                    found.append(child)
+    return found
+
+
+class EpisodeReader:
+    """Causal 1 Hz ticks of one bag, as the preset maps its topics to cameras and state.
+
+    Use as a context manager. `warnings` collects what was wrong but not fatal (stale streams,
+    bad messages, out-of-order stamps, a damaged tail), each naming bag, topic and time.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        preset: Preset,
+        *,
+        rate_hz: float = 1.0,
+        max_age_s: float = 0.5,
+        stamp_source: str = "header",
+        image_size: tuple[int, int] | None = None,
+    ) -> None:
+        if stamp_source not in STAMP_SOURCES:
+            raise ValueError(f"stamp_source must be one of {STAMP_SOURCES}, got {stamp_source!r}")
+        self.path = Path(path)
+        self.name = self.path.stem if self.path.is_file() else self.path.name
+        self.preset = preset
+        self.rate_hz = rate_hz
+        self.max_age_ns = max_age_ns(max_age_s)
+        self.stamp_source = stamp_source
+        self.image_size = image_size
+        self.warnings: list[str] = []
+        self._warned: set[tuple[str, str]] = set()
+        self._store = typestore()
+        self._reader = self._open()
+        self.streams = self._resolve_streams()
+
+    def _open(self) -> Reader | SalvagedBag:
+        try:
+            reader = Reader(self.path)
+            reader.open()
+            return reader
+        except Exception as exc:  # rosbags raises several types for unreadable bags
+            problem = str(exc)
+        salvaged = salvage(self.path)
+        if salvaged is None:
+            raise BagError(f"{self.path}: cannot open bag: {problem}")
+        self._warn(("bag", "salvaged"), f"{self.path}: damaged ({problem}; {salvaged.error}); using the "
+                   f"{salvaged.message_count} messages before the damage, up to {seconds(salvaged.end_time)}")
+        return salvaged
+
+    def __enter__(self) -> EpisodeReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._reader.close()
+
+    # -- topics -------------------------------------------------------------------------------
+    def _resolve_streams(self) -> dict[str, tuple[str, str, list[Connection]]]:
+        """stream key -> (topic, msgtype, connections). Cameras take TOPIC or TOPIC/compressed."""
+        by_topic: dict[str, list[Connection]] = defaultdict(list)
+        for conn in self._reader.connections:
+            by_topic[conn.topic].append(conn)
+        available = ", ".join(f"{t} [{c[0].msgtype}]" for t, c in sorted(by_topic.items())) or "none"
+        streams: dict[str, tuple[str, str, list[Connection]]] = {}
+        for cam in CAMERAS:
+            base = self.preset.cameras[cam]
+            for topic, msgtype in ((base, IMAGE), (f"{base}/compressed", COMPRESSED_IMAGE)):
+                conns = [c for c in by_topic.get(topic, []) if c.msgtype == msgtype]
+                if conns:
+                    streams[cam] = (topic, msgtype, conns)
+                    break
+            else:
+                raise BagError(
+                    f"{self.path}: camera {cam!r} needs {base} (Image) or {base}/compressed "
+                    f"(CompressedImage) for preset {self.preset.name!r}; bag has: {available}"
+                )
+        for src in self.preset.state:
+            conns = [c for c in by_topic.get(src.topic, []) if c.msgtype == JOINT_STATE]
+            if not conns:
+                raise BagError(
+                    f"{self.path}: state topic {src.topic} (JointState) missing for preset "
+                    f"{self.preset.name!r}; bag has: {available}"
+                )
+            streams[src.topic] = (src.topic, JOINT_STATE, conns)
+        if not self._reader.message_count:
+            raise BagError(f"{self.path}: bag has no messages")
+        for topic, _, conns in streams.values():
+            if not sum(c.msgcount for c in conns):
+                raise BagError(f"{self.path}: topic {topic} has no messages")
+        return streams
+
+    @property
+    def start_ns(self) -> int:
+        return self._reader.start_time
+
+    @property
+    def end_ns(self) -> int:
+        return self._reader.end_time - 1  # rosbags' end_time is one past the last message
+
+    def _warn(self, key: tuple[str, str], text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.warnings.append(text)
+            log.warning(text)
+
+    # -- sampling -----------------------------------------------------------------------------
+    def _records(self, start_ns: int, stop_ns: int) -> dict[str, list[Record]]:
+        """Undecoded records of every stream received in [start, stop)."""
+        key_of = {c.id: key for key, (_, _, conns) in self.streams.items() for c in conns}
+        conns = [c for _, _, cs in self.streams.values() for c in cs]
+        out: dict[str, list[Record]] = defaultdict(list)
+        for conn, recv_ns, raw in self._reader.messages(conns, start=start_ns, stop=stop_ns):
+            out[key_of[conn.id]].append(Record(stamp_ns=header_stamp_ns(raw), recv_ns=recv_ns, raw=raw))
+        return out
+
+    def _check_order(self, key: str, records: list[Record]) -> None:
+        topic = self.streams[key][0]
+        for prev, rec in zip(records, records[1:]):
+            if rec.stamp_ns < prev.stamp_ns:
+                self._warn((key, "order"), f"{self.path}: {topic} at {seconds(rec.recv_ns)}: header stamps "
+                           f"out of order ({seconds(rec.stamp_ns)} after {seconds(prev.stamp_ns)})")
+            elif rec.stamp_ns == prev.stamp_ns:
+                self._warn((key, "dup"), f"{self.path}: {topic} at {seconds(rec.recv_ns)}: duplicate "
+                           f"header stamp {seconds(rec.stamp_ns)}")
+
+    def first_tick_ns(self) -> int:
+        """The first instant at which every stream has a message (ticks start there)."""
+        firsts = []
+        for key, (topic, _, conns) in self.streams.items():
+            try:
+                _, recv_ns, raw = next(self._reader.messages(conns))
+            except StopIteration:
+                raise BagError(f"{self.path}: topic {topic} has no messages") from None
+            firsts.append(max(recv_ns, header_stamp_ns(raw) if self.stamp_source == "header" else recv_ns))
+        return max(firsts)
+
+    def tick_times(self) -> list[int]:
+        return tick_times(self.first_tick_ns(), self.end_ns, self.rate_hz)
+
+    def ticks(self) -> Iterator[Tick]:
+        """Yield the episode's ticks in order; a damaged tail ends the episode with a warning."""
+        times = self.tick_times()
+        for index, t_ns in enumerate(times):
+            try:
+                records = self._records(t_ns - self.max_age_ns, t_ns + 1)
+            except _READ_ERRORS as exc:
+                if isinstance(exc, ArmError):
+                    raise
+                self._warn(("bag", "tail"), f"{self.path}: unreadable after {seconds(t_ns)} ({exc}); "
+                           f"using the {index} readable ticks")
+                return
+            yield self._tick(index, t_ns, records)
+
+    def _tick(self, index: int, t_ns: int, records: dict[str, list[Record]]) -> Tick:
+        tick = Tick(index=index, t_ns=t_ns)
+        picked: dict[str, Record] = {}
+        for key, (topic, _, _) in self.streams.items():
+            self._check_order(key, records.get(key, []))
+            rec = pick_latest(records.get(key, []), t_ns, self.max_age_ns, self.stamp_source)
+            if rec is None:
+                tick.problem = f"{topic} stale (no message in the {self.max_age_ns / NS:.2f} s before the tick)"
+                self._warn((key, "stale"), f"{self.path}: {topic} at {seconds(t_ns)}: {tick.problem}; "
+                           "such ticks are skipped")
+                return tick
+            picked[key] = rec
+            tick.stamps_ns[key] = rec.time(self.stamp_source)
+        try:
+            for cam in CAMERAS:
+                topic, msgtype, _ = self.streams[cam]
+                msg = self._decode(picked[cam], msgtype, topic, t_ns)
+                tick.images[cam] = self._guard(topic, t_ns, lambda m=msg: decode_image(m, self.image_size))
+            states = [self._decode(picked[s.topic], JOINT_STATE, s.topic, t_ns) for s in self.preset.state]
+            tick.state = self._guard("state", t_ns, lambda: assemble_state(states, self.preset.state))
+        except _TickProblem as problem:
+            tick.problem = str(problem)
+            tick.images.clear()
+        return tick
+
+    def _decode(self, rec: Record, msgtype: str, topic: str, t_ns: int) -> object:
+        return self._guard(topic, t_ns, lambda: self._store.deserialize_cdr(rec.raw, msgtype))
+
+    def _guard(self, topic: str, t_ns: int, fn):  # noqa: ANN001, ANN202 - tiny local helper
+        """Run fn; turn a bad message into a tick problem (warned once per topic and kind)."""
+        try:
+            return fn()
+        except StateError as exc:
+            text = f"{self.path}: {exc.topic} at {seconds(t_ns)}: {exc.what}"
+            self._warn((exc.topic, "state"), text + "; such ticks are skipped")
+            raise _TickProblem(text) from None
+        except (ArmError, AssertionError, ValueError, struct.error, IndexError) as exc:
+            text = f"{self.path}: {topic} at {seconds(t_ns)}: {exc}"
+            self._warn((topic, type(exc).__name__), text + "; such ticks are skipped")
+            raise _TickProblem(text) from None
+
+
+class _TickProblem(Exception):
+    """Internal: one tick cannot be used; the message says why."""
+
+
+__all__ = ["EpisodeReader", "find_bags"]

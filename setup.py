@@ -1,0 +1,31 @@
+"""ament_python set-up for arm_ros (works with colcon on a ROS install and with plain pip)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "arm_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (f"share/{PACKAGE}/config/presets", glob("config/presets/*.yaml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        (f"share/{PACKAGE}/msg_schemas/arm_ros_msgs/msg", glob("msg_schemas/arm_ros_msgs/msg/*.msg")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="arm_ros developers",
+    maintainer_email="arm-ros@example.com",
+    description="ARM (Advantage Reward Modeling) for bimanual ALOHA robots on ROS 2 Jazzy.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "arm = arm_ros.cli:main",
+        ],
+    },
+)
