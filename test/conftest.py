@@ -23,3 +23,27 @@ def trossen():
 @pytest.fixture(scope="session")
 def agilex():
     return load_preset("agilex")
+
+
+@pytest.fixture(scope="session")
+def rclpy_context():
+    """rclpy initialised once for the session, in the session's private DDS domain."""
+    import rclpy
+
+    rclpy.init()
+    yield rclpy
+    rclpy.shutdown()
+
+
+def spin_until(node, predicate, timeout_s: float = 15.0) -> bool:
+    """Spin `node` until predicate() holds or the timeout passes; discovery takes 0.5-3 s here."""
+    import time
+
+    import rclpy
+
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        rclpy.spin_once(node, timeout_sec=0.05)
+    return True
