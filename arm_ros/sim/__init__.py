@@ -1,0 +1,6 @@
+"""ALOHA transfer-cube sim (gym-aloha's physics and reward) with ALOHA's three cameras, scripted
+episodes and ground truth, recorded to rosbag2 MCAP."""
+import os
+
+# Headless rendering; must be set before dm_control / gym_aloha are imported.
+os.environ.setdefault("MUJOCO_GL", "egl")

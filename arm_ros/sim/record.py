@@ -1,0 +1,181 @@
+"""`arm sim record`: scripted ALOHA transfer-cube episodes to rosbag2 MCAP plus ground truth.
+
+Each episode is a rosbag2 directory with real Trossen ALOHA topic names (`trossen_aloha` preset):
+three cameras (raw rgb8 Image or JPEG CompressedImage at `camera_hz`) and the two follower arms'
+JointState at 50 Hz; beside it `<episode>.truth.json` (see `arm_ros.sim.truth` and docs in README).
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from arm_ros.atomic import atomic_path
+from arm_ros.episode import NS
+
+JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper",
+               "left_finger", "right_finger")
+START_NS = 1_700_000_000 * NS  # sim episodes are stamped from this instant
+EVAL_SEED_START = 1000  # seeds from here on are kept for external evaluation
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    name: str
+    seed: int
+    variant: str
+    slowdown: float = 1.5
+    camera_hz: float = 10.0
+    width: int = 640
+    height: int = 480
+    image_format: str = "jpeg"  # "jpeg" (CompressedImage) or "raw" (rgb8 Image)
+    jpeg_quality: int = 85
+
+
+def _make_env():
+    from dm_control import mujoco
+    from dm_control.rl import control
+    from gym_aloha.constants import DT
+    from gym_aloha.tasks.sim import TransferCubeTask
+
+    from arm_ros.sim.scene import model_path
+
+    class RecordingTask(TransferCubeTask):
+        """gym-aloha's task (physics, reset and reward unchanged) minus its three renders per step."""
+
+        def get_observation(self, physics):
+            return {"qpos": self.get_qpos(physics)}
+
+    physics = mujoco.Physics.from_xml_path(str(model_path()))
+    env = control.Environment(physics, RecordingTask(), float("inf"), control_timestep=DT,
+                              n_sub_steps=None, flat_observation=False)
+    return env, DT
+
+
+def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
+    """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
+    from gym_aloha.tasks.sim import BOX_POSE
+    from gym_aloha.utils import sample_box_pose
+    from scipy.spatial.transform import Rotation
+
+    from arm_ros.bagio.writer import BagWriter, compressed_msg, image_msg, joint_state_msg
+    from arm_ros.presets import load_preset
+    from arm_ros.sim import script
+    from arm_ros.sim.ik import ARM_QPOS, ArmIK
+    from arm_ros.sim.scene import CAMERAS
+    from arm_ros.sim.truth import contact_flags, dense_progress, interval_labels
+
+    out_dir = Path(out_dir)
+    preset = load_preset("trossen_aloha")
+    env, dt = _make_env()
+    BOX_POSE[0] = sample_box_pose(spec.seed)
+    env.reset()
+    physics = env.physics
+    rng = np.random.RandomState(spec.seed)
+    ik = ArmIK(physics.model.ptr)
+
+    qpos0 = physics.data.qpos.copy()
+    poses = [ik.site_pose(qpos0, arm) for arm in (0, 1)]
+    side = {0: Rotation.from_matrix(poses[0][1]), 1: Rotation.from_matrix(poses[1][1])}
+    pick = side[1] * Rotation.from_euler("y", 60, degrees=True)  # right gripper tilted down to pick
+    right_segments, left_segments = script.build(spec.variant, rng, spec.slowdown)
+    # the left gripper turns its fingers vertical so they pinch the cube's top and bottom faces,
+    # clear of the right gripper's fingers on its sides
+    handover = side[0] * Rotation.from_euler("x", 90, degrees=True)
+    timelines = {
+        1: script.ArmTimeline(right_segments, {
+            "pick": lambda s: pick,
+            "pick_aligned": lambda s: Rotation.from_euler("z", s["cube_yaw"]) * pick}),
+        0: script.ArmTimeline(left_segments, {"side": lambda s: handover}),
+    }
+    commands = {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}
+    duration = max(t.end_t for t in timelines.values())
+    n_steps = int(round(duration / dt))
+    camera_every = max(1, int(round(1 / (spec.camera_hz * dt))))
+
+    flags, cube, grip = [], [], []
+    bag_path = out_dir / spec.name
+    with BagWriter(bag_path, "mcap") as writer:
+        for step in range(n_steps + 1):
+            t_ns = START_NS + round(step * dt * NS)
+            qpos = physics.data.qpos.copy()
+            box = physics.named.data.qpos["red_box_joint"]
+            state = {"cube": box[:3].copy(), "cube_yaw": script.cube_yaw(box[3:7])}
+            # ground truth and the robot's own streams, at the instant before this control step
+            flags.append(contact_flags(physics))
+            cube.append(state["cube"])
+            grip.append(ik.site_pose(qpos, 1)[0])
+            obs_qpos = env.task.get_qpos(physics)
+            for arm, src in enumerate(preset.state):
+                a = slice(0, 7) if arm == 0 else slice(7, 14)
+                fingers = qpos[ARM_QPOS[arm].stop:ARM_QPOS[arm].stop + 2]
+                writer.write(src.topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES, [*obs_qpos[a], *fingers]))
+            if step % camera_every == 0:
+                for cam, cam_name in CAMERAS.items():
+                    rgb = physics.render(spec.height, spec.width, camera_id=cam_name)
+                    base = preset.cameras[cam]
+                    if spec.image_format == "jpeg":
+                        writer.write(f"{base}/compressed", t_ns, compressed_msg(t_ns, rgb, "jpeg", spec.jpeg_quality))
+                    else:
+                        writer.write(base, t_ns, image_msg(t_ns, rgb, "rgb8"))
+            if step == n_steps:
+                break
+            action = np.zeros(14)
+            for arm in (0, 1):
+                t = step * dt
+                pos, rot, g = timelines[arm].command(t, state, *commands[arm])
+                commands[arm] = (pos, rot, g)
+                q = ik.solve(qpos, arm, pos, rot.as_matrix())
+                qpos[ARM_QPOS[arm]] = q
+                action[7 * arm: 7 * arm + 6] = q
+                action[7 * arm + 6] = g
+            env.step(action)
+
+    progress = dense_progress(np.array(flags), np.array(cube), np.array(grip))
+    tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
+    ticks = progress[tick_steps]
+    summary = {
+        **asdict(spec),
+        "success": bool(progress[-1] >= 1.0),
+        "control_hz": 1 / dt,
+        "start_ns": START_NS,
+        "duration_s": n_steps * dt,
+        "progress": progress.round(4).tolist(),
+        "tick_ns": [START_NS + round(s * dt * NS) for s in tick_steps],
+        "tick_progress": ticks.round(4).tolist(),
+        "labels": interval_labels(ticks).tolist(),
+    }
+    with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
+        tmp.write_text(json.dumps(summary))
+    return summary
+
+
+def plan(n_episodes: int, seed_start: int, variants: list[str], slowdown: tuple[float, float],
+         **kwargs) -> list[EpisodeSpec]:
+    """Episode specs: variants cycle in order, slowdown drawn per seed from the given range."""
+    specs = []
+    for i in range(n_episodes):
+        seed = seed_start + i
+        rng = np.random.RandomState(seed + 7919)
+        specs.append(EpisodeSpec(name=f"episode_{seed:04d}_{variants[i % len(variants)]}", seed=seed,
+                                 variant=variants[i % len(variants)],
+                                 slowdown=round(float(rng.uniform(*slowdown)), 3), **kwargs))
+    return specs
+
+
+def record_all(specs: list[EpisodeSpec], out_dir: str | Path, workers: int = 2) -> Iterator[dict]:
+    """Record episodes in `workers` processes, yielding summaries as they finish."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if workers <= 1:
+        for spec in specs:
+            yield record_episode(spec, out_dir)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(record_episode, spec, out_dir) for spec in specs]
+        for fut in futures:
+            yield fut.result()

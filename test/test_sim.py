@@ -1,0 +1,64 @@
+"""The ALOHA sim recorder: scripted variants succeed or fail as designed, bags read back through the
+trossen_aloha preset, and the ground truth lines up with the reader's ticks."""
+import json
+
+import numpy as np
+import pytest
+
+from arm_ros.bagio import EpisodeReader
+from arm_ros.cli import main
+from arm_ros.sim.record import EpisodeSpec, record_episode
+from arm_ros.sim.truth import interval_labels
+
+EXPECTED_SUCCESS = {"success": True, "drop": False, "regrasp": True, "stall": True, "miss": False}
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    summaries = {v: record_episode(EpisodeSpec(name=v, seed=3, variant=v, slowdown=1.0, width=64, height=48,
+                                               camera_hz=5), out) for v in EXPECTED_SUCCESS}
+    return out, summaries
+
+
+@pytest.mark.parametrize("variant", list(EXPECTED_SUCCESS))
+def test_variant_outcome_and_labels(episodes, variant):
+    _, s = episodes
+    s = s[variant]
+    assert s["success"] is EXPECTED_SUCCESS[variant]
+    progress = np.array(s["progress"])
+    assert progress.min() >= 0 and progress.max() <= 1
+    labels = np.array(s["labels"])
+    assert len(labels) == len(s["tick_ns"]) - 1
+    assert labels.tolist() == interval_labels(np.array(s["tick_progress"])).tolist()
+    if variant in ("drop", "regrasp", "miss"):
+        assert (labels == -1).any()  # the drop or the empty lift is a regression
+    else:
+        assert not (labels == -1).any()
+    if variant == "stall":
+        zeros = np.diff(np.flatnonzero(np.r_[1, labels != 0, 1])) - 1
+        assert zeros.max() >= 2  # at least two stagnant seconds in a row while holding
+    if variant == "regrasp":
+        first_drop = int(np.argmax(labels == -1))
+        assert (labels[first_drop:] == 1).sum() >= 3  # progress resumes after the drop
+
+
+def test_bag_reads_back_and_truth_lines_up(episodes, trossen):
+    out, summaries = episodes
+    truth = json.loads((out / "regrasp.truth.json").read_text())
+    with EpisodeReader(out / "regrasp", trossen) as reader:
+        ticks = list(reader.ticks())
+    assert [t.t_ns for t in ticks] == truth["tick_ns"]
+    assert all(t.valid for t in ticks)
+    assert ticks[0].images["left_wrist"].shape == (48, 64, 3)
+    assert ticks[0].state.shape == (14,)
+    # the recorded gripper opens and closes: the right gripper (index 13) changes over the episode
+    grippers = np.array([t.state[13] for t in ticks])
+    assert grippers.max() - grippers.min() > 0.5
+
+
+def test_cli_refuses_evaluation_seeds(tmp_path, capsys):
+    assert main(["sim", "record", "--out", str(tmp_path), "--episodes", "2", "--seed-start", "999"]) == 2
+    assert "kept for external evaluation" in capsys.readouterr().err
+    assert main(["sim", "record", "--out", str(tmp_path), "--variants", "wobble"]) == 2
+    assert "unknown variants ['wobble']" in capsys.readouterr().err
