@@ -1,4 +1,4 @@
-"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`.
+"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`.
 
 Every error a user can cause (a bad path, a missing topic, a malformed preset) ends in one line
 on stderr and exit status 2, never a traceback.
@@ -23,6 +23,13 @@ EXAMPLES = {
   arm inspect bags/
   arm inspect run1.mcap --preset agilex --max-age 0.3
   arm inspect my_bags/ --preset ./my_robot.yaml --stamp-source receive""",
+    "train": """examples:
+  arm train data/sim_train --val data/sim_eval --out models/my_arm --preset trossen_aloha
+  arm train demos/ --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
+  arm train data/sim_train --out /tmp/m --epochs 2 --d-model 128 --layers 8 --heads 4 --lr 3e-4""",
+    "eval": """examples:
+  arm eval data/sim_eval --preset trossen_aloha
+  arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""",
 }
 
 
@@ -34,6 +41,27 @@ def _add_sampling_args(p: argparse.ArgumentParser) -> None:
                    help="a tick is skipped when a stream's latest message is older than this (default: 0.5 s)")
     p.add_argument("--stamp-source", choices=("header", "receive"), default="header",
                    help="judge message times by header stamp or receive (bag log) time (default: header)")
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--encoder", choices=("cnn", "clip"), default="cnn")
+    p.add_argument("--clip-path", default="", help="local CLIP ViT-B/32 (Hugging Face directory) for --encoder clip")
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="encoder input size (default: 96 72 for cnn, 224 224 for clip)")
+    p.add_argument("--d-model", type=int, default=512)
+    p.add_argument("--layers", type=int, default=8)
+    p.add_argument("--heads", type=int, default=8)
+    p.add_argument("--window", type=int, default=5, help="causal window in ticks (paper: 5)")
+    p.add_argument("--cache", type=Path, default=Path(".cache/arm_steps"), help="decoded-step cache directory")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+
+
+def _add_runtime_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--cache", type=Path, default=Path(".cache/arm_steps"), help="decoded-step cache directory")
+    p.add_argument("--clip-path", default=None, help="override the checkpoint's CLIP path")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,6 +88,35 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--format", choices=("jpeg", "raw"), default="jpeg",
                      help="CompressedImage JPEG or raw rgb8 Image (default: jpeg)")
     rec.add_argument("--workers", type=int, default=2, help="parallel sim processes (default: 2)")
+
+    tr = sub.add_parser("train", help="train ARM on labelled bags (.truth.json / .labels.json beside each bag)",
+                        epilog=EXAMPLES["train"], formatter_class=argparse.RawDescriptionHelpFormatter)
+    tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
+    tr.add_argument("--val", nargs="*", default=[], metavar="PATH", help="held-out bags for per-epoch metrics")
+    tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
+    _add_sampling_args(tr)
+    _add_model_args(tr)
+    tr.add_argument("--epochs", type=int, default=2, help="(paper: 2)")
+    tr.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 64)")
+    tr.add_argument("--lr", type=float, default=5e-5, help="AdamW learning rate (paper: 5e-5)")
+    tr.add_argument("--weight-decay", type=float, default=1e-3, help="(paper: 1e-3)")
+    tr.add_argument("--warmup", type=int, default=1000, help="warm-up steps, capped at 10%% of training (paper: 1000)")
+    tr.add_argument("--bf16", action="store_true", help="bf16 autocast (faster on CPUs with AMX)")
+    tr.add_argument("--no-augment", action="store_true", help="no image shift/brightness augmentation")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--stage-baseline", action="store_true",
+                    help="train the SARM-style stage baseline instead (needs ground-truth progress)")
+
+    ev = sub.add_parser("eval", help="progress MSE, tri-state accuracy/F1 and success identification on held-out bags",
+                        epilog=EXAMPLES["eval"], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ev.add_argument("paths", nargs="+", metavar="PATH", help="held-out bags with ground truth beside them")
+    ev.add_argument("--model", default=None, help="checkpoint (default: the bundled model)")
+    ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
+    ev.add_argument("--json", type=Path, default=None, help="also write the metrics here")
+    ev.add_argument("--mode", choices=("expected", "argmax"), default="expected",
+                    help="accumulate expected increments or argmax classes (default: expected)")
+    _add_sampling_args(ev)
+    _add_runtime_args(ev)
 
     ins = sub.add_parser("inspect", help="show how a bag maps to the preset and its causal 1 Hz ticks",
                          epilog=EXAMPLES["inspect"], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -89,7 +146,9 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
         rows.append(summary)
     print(f"{'episode':32} {'variant':8} {'slowdown':>8} {'length':>8} {'success':>8}")
     for s in rows:
-        print(f"{s['name']:32} {s['variant']:8} {s['slowdown']:8.2f} {s['duration_s']:7.1f}s {str(s['success']):>8}")
+        sim = s["sim"]
+        print(f"{s['episode']:32} {sim['variant']:8} {sim['slowdown']:8.2f} {sim['duration_s']:7.1f}s "
+              f"{str(s['success']):>8}")
     print(f"{len(rows)} episodes in {args.out} ({sum(s['success'] for s in rows)} successful)")
     return 0
 
@@ -122,10 +181,89 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from arm_ros.dataset import load_episodes
+    from arm_ros.model.config import ModelConfig
+    from arm_ros.presets import load_preset
+    from arm_ros.train import TrainConfig, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    preset = load_preset(args.preset)
+    size = tuple(args.image_size or ((96, 72) if args.encoder == "cnn" else (224, 224)))
+    cfg = ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
+                      rate_hz=args.rate_hz, d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
+                      state_order=tuple(f"{s.topic}:{n}" for s in preset.state for n in (s.names or s.indices)))
+    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source}
+    train_eps = load_episodes(args.paths, preset, size, args.cache, **sampling)
+    val_eps = load_episodes(args.val, preset, size, args.cache, **sampling) if args.val else []
+    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                     warmup_steps=args.warmup, bf16=args.bf16, augment=not args.no_augment, seed=args.seed)
+    print(f"training on {len(train_eps)} episodes ({sum(len(e.steps) for e in train_eps)} ticks), "
+          f"{len(val_eps)} held out", file=sys.stderr)
+    log = lambda line: print(line, file=sys.stderr)  # noqa: E731
+    if args.stage_baseline:
+        from arm_ros.baseline import train_stage
+
+        train_stage(train_eps, cfg, tc, args.out, log=log)
+    else:
+        train(train_eps, val_eps, cfg, tc, args.out, log=log)
+    print(f"checkpoint: {args.out}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from arm_ros.dataset import load_episodes
+    from arm_ros.engine import Engine
+    from arm_ros.evaluate import metrics, predict
+    from arm_ros.models import resolve_model
+    from arm_ros.presets import load_preset
+
+    preset = load_preset(args.preset)
+    engine = Engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
+                    clip_path=args.clip_path)
+    episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, rate_hz=args.rate_hz,
+                             max_age_s=args.max_age, stamp_source=args.stamp_source)
+    preds, rate = predict(engine, episodes, args.mode)
+    results = {"ARM": {**metrics(episodes, preds), "steps_per_s": rate, "model": engine.model_id}}
+    if args.baseline:
+        from arm_ros.baseline import StageEngine, predict_stage
+
+        stage = StageEngine(args.baseline, device=args.device, threads=args.threads)
+        sp, srate = predict_stage(stage, episodes)
+        results["stage baseline"] = {**metrics(episodes, sp), "steps_per_s": srate, "model": stage.model_id}
+    print(format_table(results))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def format_table(results: dict) -> str:
+    names = list(results)
+    rows = [("episodes (successful / failed)", lambda r: f"{r['episodes']} ({r['n_successful']} / {r['n_failed']})"),
+            ("progress MSE", lambda r: f"{r['progress_mse']:.4f}"),
+            ("tri-state accuracy", lambda r: f"{r['tri_state_accuracy']:.3f}"),
+            ("F1 regress / stagnant / progress",
+             lambda r: " / ".join(f"{r['f1'][k]:.2f}" for k in ("regress", "stagnant", "progress"))),
+            ("success id. SE (successful)", lambda r: f"{100 * r['success_id_SE']:.1f} %"),
+            ("success id. FE (failed)", lambda r: f"{100 * r['success_id_FE']:.1f} %"),
+            ("throughput (steps/s)", lambda r: f"{r['steps_per_s']:.1f}")]
+    width = max(len(r[0]) for r in rows)
+    lines = [f"{'':{width}}  " + "  ".join(f"{n:>22}" for n in names)]
+    for label, fn in rows:
+        lines.append(f"{label:{width}}  " + "  ".join(f"{fn(results[n]):>22}" for n in names))
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
-    handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect}
+    handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect, ("train", None): cmd_train,
+                ("eval", None): cmd_eval}
     try:
         return handlers[(args.command, getattr(args, "sim_command", None))](args)
     except ArmError as exc:

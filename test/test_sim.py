@@ -26,11 +26,11 @@ def test_variant_outcome_and_labels(episodes, variant):
     _, s = episodes
     s = s[variant]
     assert s["success"] is EXPECTED_SUCCESS[variant]
-    progress = np.array(s["progress"])
+    progress = np.array(s["sim"]["dense_progress"])
     assert progress.min() >= 0 and progress.max() <= 1
     labels = np.array(s["labels"])
     assert len(labels) == len(s["tick_ns"]) - 1
-    assert labels.tolist() == interval_labels(np.array(s["tick_progress"])).tolist()
+    assert labels.tolist() == interval_labels(np.array(s["progress"])).tolist()
     if variant in ("drop", "regrasp", "miss"):
         assert (labels == -1).any()  # the drop or the empty lift is a regression
     else:
@@ -62,3 +62,15 @@ def test_cli_refuses_evaluation_seeds(tmp_path, capsys):
     assert "kept for external evaluation" in capsys.readouterr().err
     assert main(["sim", "record", "--out", str(tmp_path), "--variants", "wobble"]) == 2
     assert "unknown variants ['wobble']" in capsys.readouterr().err
+
+
+def test_cli_inspect_on_the_sample_bags(capsys):
+    from pathlib import Path
+
+    bags = Path(__file__).resolve().parent.parent / "bags"
+    assert main(["inspect", str(bags), "--preset", "trossen_aloha"]) == 0
+    out = capsys.readouterr().out
+    assert "episode_0900_regrasp" in out and "ticks at 1 Hz: 26 (26 valid)" in out
+    assert main(["inspect", str(bags)]) == 1  # default preset agilex: topics missing, said per bag
+    err = capsys.readouterr().err
+    assert "camera 'high' needs /camera_f/color/image_raw" in err

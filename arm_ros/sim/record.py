@@ -2,7 +2,8 @@
 
 Each episode is a rosbag2 directory with real Trossen ALOHA topic names (`trossen_aloha` preset):
 three cameras (raw rgb8 Image or JPEG CompressedImage at `camera_hz`) and the two follower arms'
-JointState at 50 Hz; beside it `<episode>.truth.json` (see `arm_ros.sim.truth` and docs in README).
+JointState at 50 Hz; beside it `<episode>.truth.json`, a labels file (`arm_ros.labels`) with the
+sim's dense progress added.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from arm_ros.atomic import atomic_path
 from arm_ros.episode import NS
+from arm_ros.labels import LABELS_FORMAT
 
 JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper",
                "left_finger", "right_finger")
@@ -139,15 +141,15 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
     ticks = progress[tick_steps]
     summary = {
-        **asdict(spec),
-        "success": bool(progress[-1] >= 1.0),
-        "control_hz": 1 / dt,
-        "start_ns": START_NS,
-        "duration_s": n_steps * dt,
-        "progress": progress.round(4).tolist(),
+        "format": LABELS_FORMAT,
+        "episode": spec.name,
+        "source": "sim",
         "tick_ns": [START_NS + round(s * dt * NS) for s in tick_steps],
-        "tick_progress": ticks.round(4).tolist(),
         "labels": interval_labels(ticks).tolist(),
+        "progress": ticks.round(4).tolist(),
+        "success": bool(progress[-1] >= 1.0),
+        "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt,
+                "dense_progress": progress.round(4).tolist()},
     }
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
         tmp.write_text(json.dumps(summary))

@@ -1,0 +1,123 @@
+"""The one inference engine, shared by the live node and the offline annotator.
+
+Step features are computed once per tick (`encode`); the aggregator then runs either
+- MIMO (offline, paper Sec. 3.3): windows of `window` ticks overlapping by one tick, so every
+  interval is predicted exactly once, batched across episodes in one forward pass; a short tail
+  window is padded by repeating its last frame and the padded predictions are dropped; or
+- causal (`CausalSession`, the live node's path): at each tick the window of the last <= `window`
+  valid steps, keeping the outputs of its newest frame.
+"""
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from arm_ros.model.checkpoint import load_checkpoint, model_id
+from arm_ros.model.network import ArmModel
+
+PRECISIONS = ("fp32", "bf16")
+ENCODE_BATCH = 64
+
+
+class Engine:
+    def __init__(self, model_path: str | Path, *, device: str = "cpu", threads: int | None = None,
+                 precision: str = "fp32", clip_path: str | None = None, expect: dict | None = None) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if threads:
+            torch.set_num_threads(threads)
+        self.device = torch.device(device)
+        self.model: ArmModel = load_checkpoint(model_path, expect=expect, clip_path=clip_path).to(self.device)
+        self.cfg = self.model.cfg
+        self.model_id = model_id(model_path)
+        self.bf16 = precision == "bf16"
+        if self.bf16 and not self.model.encoder.trainable:
+            self.model.encoder.to(torch.bfloat16)
+
+    @torch.no_grad()
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        """uint8 (N, cameras, H, W, 3) at cfg.image_size -> float32 (N, feature_dim)."""
+        out = []
+        for k in range(0, len(images), ENCODE_BATCH):
+            x = torch.from_numpy(np.ascontiguousarray(images[k:k + ENCODE_BATCH])).to(self.device)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                out.append(self.model.encode_steps(x).float().cpu())
+        return torch.cat(out).numpy() if out else np.zeros((0, self.model.encoder.feature_dim), np.float32)
+
+    @torch.no_grad()
+    def forward(self, feats: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, T, D), (B, T, 14) -> interval probabilities (B, T-1, 3), completion probabilities (B, T)."""
+        f = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32)).to(self.device)
+        s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)).to(self.device)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            interval, completion = self.model(f, s, torch.zeros(len(f), dtype=torch.long, device=self.device))
+        return (torch.softmax(interval.float(), -1).cpu().numpy(), torch.sigmoid(completion.float()).cpu().numpy())
+
+    def mimo(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
+             ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Offline MIMO over many episodes at once.
+
+        Each episode is (features (N, D), states (N, 14), valid (N,)); returns per episode interval
+        probabilities (N-1, 3) and completion (N,), NaN where a tick or interval touches an invalid tick.
+        """
+        w = self.cfg.window
+        windows, owners = [], []  # owners: (episode, first tick, real length)
+        for e, (feats, states, valid) in enumerate(episodes):
+            for start, stop in _valid_runs(valid):
+                for s in range(start, stop - 1 if stop - start > 1 else stop, w - 1):
+                    n = min(w, stop - s)
+                    idx = np.r_[np.arange(s, s + n), np.full(w - n, s + n - 1)]  # pad: repeat the last frame
+                    windows.append((feats[idx], states[idx]))
+                    owners.append((e, s, n))
+        results = [(np.full((len(v) - 1, 3), np.nan, np.float32), np.full(len(v), np.nan, np.float32))
+                   for _, _, v in episodes]
+        for k in range(0, len(windows), 256):
+            chunk = windows[k:k + 256]
+            probs, comp = self.forward(np.stack([c[0] for c in chunk]), np.stack([c[1] for c in chunk]))
+            for (e, s, n), p, c in zip(owners[k:k + 256], probs, comp):
+                results[e][0][s:s + n - 1] = p[:n - 1]
+                first = 0 if np.isnan(results[e][1][s]) else 1  # a shared first frame keeps the longer context
+                results[e][1][s + first:s + n] = c[first:n]
+        return results
+
+    def session(self) -> CausalSession:
+        return CausalSession(self)
+
+
+class CausalSession:
+    """Sliding causal window for online use; `push` one valid step per tick."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.steps: deque[tuple[np.ndarray, np.ndarray, int]] = deque(maxlen=engine.cfg.window)
+
+    def reset(self) -> None:
+        self.steps.clear()
+
+    def push(self, feature: np.ndarray, state: np.ndarray, stamp_ns: int) -> tuple[np.ndarray | None, float]:
+        """Add a step; return the newest interval's probabilities (None on the first step) and completion."""
+        self.steps.append((feature, state, stamp_ns))
+        feats = np.stack([s[0] for s in self.steps])[None]
+        states = np.stack([s[1] for s in self.steps])[None]
+        probs, comp = self.engine.forward(feats, states)
+        return (probs[0, -1] if len(self.steps) > 1 else None), float(comp[0, -1])
+
+    @property
+    def window_stamps_ns(self) -> list[int]:
+        return [s[2] for s in self.steps]
+
+
+def _valid_runs(valid: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of consecutive valid ticks."""
+    runs, start = [], None
+    for i, v in enumerate(list(valid) + [False]):
+        if v and start is None:
+            start = i
+        elif not v and start is not None:
+            runs.append((start, i))
+            start = None
+    return runs

@@ -1,0 +1,2 @@
+"""The ARM network (paper Sec. 3.2): config, image/text encoders, the MIMO Transformer with its
+interval and completion heads, losses, and checkpoints."""

@@ -1,0 +1,88 @@
+"""Global progress reconstruction and the MIMO windowing on hand-built cases."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arm_ros.progress import RunningProgress, increments, reconstruct
+
+P, S, R = [0, 0, 1], [0, 1, 0], [1, 0, 0]
+
+
+def probs(*rows):
+    return np.array(rows, dtype=np.float64)
+
+
+def test_completion_anchors_at_one_and_start_is_zero():
+    p = probs(P, P, P, P, S)
+    comp = np.array([0, 0, 0, 0, 0.9, 0.95])
+    out = reconstruct(p, comp, ref_steps=10)
+    assert out[0] == 0 and out[4] == 1 and out[5] == 1
+    assert np.allclose(out[:5], [0, 0.25, 0.5, 0.75, 1.0])
+
+
+def test_a_drop_makes_progress_dip_and_recover():
+    p = probs(P, P, P, P, R, P, P, P, P)
+    comp = np.zeros(10)
+    comp[-1] = 0.9
+    out = reconstruct(p, comp, ref_steps=6, regress_ratio=2.0)
+    assert out[4] > out[5]  # the regression shows
+    assert out[-1] == 1 and np.all(np.diff(out[5:]) > 0)
+
+
+def test_a_stall_keeps_progress_flat():
+    p = probs(P, P, S, S, S, P, P)
+    comp = np.zeros(8)
+    comp[-1] = 1
+    out = reconstruct(p, comp, ref_steps=4)
+    assert out[2] == out[3] == out[4] == out[5]
+    assert out[-1] == 1
+
+
+def test_failed_episode_is_scaled_by_reference_steps():
+    p = probs(P, P, P, S, R)
+    out = reconstruct(p, np.zeros(6), ref_steps=10, regress_ratio=1.0)
+    assert np.allclose(out, [0, 0.1, 0.2, 0.3, 0.3, 0.2])
+
+
+def test_progress_stays_in_unit_interval():
+    out = reconstruct(probs(R, R, P, P, P, P), np.zeros(7), ref_steps=2)
+    assert out.min() == 0 and out.max() == 1
+
+
+def test_expected_vs_argmax_increments():
+    p = probs([0.2, 0.3, 0.5])
+    assert np.isclose(increments(p, 1.0, "expected")[0], 0.3)
+    assert increments(p, 1.0, "argmax")[0] == 1.0
+    assert increments(probs([0.6, 0.3, 0.1]), 2.0, "argmax")[0] == -2.0
+    with pytest.raises(ValueError):
+        increments(p, 1.0, "median")
+
+
+def test_fragment_counts_back_from_the_anchor():
+    """A DAgger fragment picks up mid-task: its start is not 0."""
+    p = probs(P, P, P)
+    comp = np.array([0, 0, 0, 0.9])
+    out = reconstruct(p, comp, ref_steps=10, fragment=True)
+    assert np.allclose(out, [0.7, 0.8, 0.9, 1.0])
+    # without an anchor, a fragment continues from a given start
+    assert np.allclose(reconstruct(p, np.zeros(4), 10, fragment=True, start=0.5), [0.5, 0.6, 0.7, 0.8])
+
+
+def test_after_completion_only_losses_count():
+    p = probs(P, P, P, R)
+    comp = np.array([0, 0, 0.9, 0.2, 0.1])
+    out = reconstruct(p, comp, ref_steps=10)
+    assert out[2] == 1 and out[3] == 1 and out[4] == 0.5
+
+
+def test_running_progress_snaps_clamps_and_resets():
+    run = RunningProgress(ref_steps=4)
+    assert run.update(None, 0.0) == 0.0
+    assert run.update(np.array(P), 0.0) == 0.25
+    assert run.update(np.array(R), 0.0) == 0.0
+    assert run.update(np.array(R), 0.0) == 0.0  # never below 0
+    assert run.update(np.array(S), 0.7) == 1.0  # confident completion
+    assert run.update(np.array(P), 0.1) == 1.0  # never above 1
+    run.reset()
+    assert run.value == 0.0
