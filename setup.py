@@ -16,6 +16,7 @@ setup(
         (f"share/{PACKAGE}/config/presets", glob("config/presets/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
         (f"share/{PACKAGE}/msg_schemas/arm_ros_msgs/msg", glob("msg_schemas/arm_ros_msgs/msg/*.msg")),
+        (f"share/{PACKAGE}/models/arm_sim_cnn", glob("models/arm_sim_cnn/*")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -26,6 +27,7 @@ setup(
     entry_points={
         "console_scripts": [
             "arm = arm_ros.cli:main",
+            "bag_annotator = arm_ros.nodes.bag_annotator:main",
         ],
     },
 )

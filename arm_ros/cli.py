@@ -1,4 +1,4 @@
-"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`.
+"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`.
 
 Every error a user can cause (a bad path, a missing topic, a malformed preset) ends in one line
 on stderr and exit status 2, never a traceback.
@@ -27,6 +27,11 @@ EXAMPLES = {
   arm train data/sim_train --val data/sim_eval --out models/my_arm --preset trossen_aloha
   arm train demos/ --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
   arm train data/sim_train --out /tmp/m --epochs 2 --d-model 128 --layers 8 --heads 4 --lr 3e-4""",
+    "annotate": """examples:
+  arm annotate bags/ --preset trossen_aloha --out out/demo
+  arm annotate demos/*.mcap --model models/my_arm --out out/demos --horizon 50
+  arm annotate demos/ --mode causal --out out/causal        # exactly what the live node would publish
+  arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo""",
     "eval": """examples:
   arm eval data/sim_eval --preset trossen_aloha
   arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""",
@@ -93,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                         epilog=EXAMPLES["train"], formatter_class=argparse.RawDescriptionHelpFormatter)
     tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
     tr.add_argument("--val", nargs="*", default=[], metavar="PATH", help="held-out bags for per-epoch metrics")
+    tr.add_argument("--val-split", type=float, default=0.0, metavar="FRACTION",
+                    help="hold out the last FRACTION of the training bags (by name) when --val is not given")
     tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
     _add_sampling_args(tr)
     _add_model_args(tr)
@@ -117,6 +124,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="accumulate expected increments or argmax classes (default: expected)")
     _add_sampling_args(ev)
     _add_runtime_args(ev)
+
+    an = sub.add_parser("annotate", help="progress, AW-BC weights and ArmReward streams for recorded bags",
+                        epilog=EXAMPLES["annotate"], formatter_class=argparse.RawDescriptionHelpFormatter)
+    an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
+    an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
+    an.add_argument("--model", default=None, help="checkpoint (default: the bundled model)")
+    an.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
+                    help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
+    an.add_argument("--progress-mode", choices=("expected", "argmax"), default="expected")
+    an.add_argument("--fragment", action="store_true", help="bags are DAgger fragments that start mid-task")
+    an.add_argument("--horizon", type=int, default=32, help="AW-BC action horizon in control frames (default: 32)")
+    an.add_argument("--rule", choices=("awbc", "clamp", "rabc"), default="awbc",
+                    help="weights: paper's AW-BC table, the plain statistical clamp, or SARM's RA-BC (default: awbc)")
+    an.add_argument("--emit-labels", action="store_true", help="also write pseudo-labels (OUT/labels/) for retraining")
+    an.add_argument("--label-confidence", type=float, default=0.9, help="pseudo-label threshold (default: 0.9)")
+    an.add_argument("--no-plots", action="store_true")
+    an.add_argument("--no-mcap", action="store_true")
+    _add_sampling_args(an)
+    _add_runtime_args(an)
 
     ins = sub.add_parser("inspect", help="show how a bag maps to the preset and its causal 1 Hz ticks",
                          epilog=EXAMPLES["inspect"], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -199,6 +225,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source}
     train_eps = load_episodes(args.paths, preset, size, args.cache, **sampling)
     val_eps = load_episodes(args.val, preset, size, args.cache, **sampling) if args.val else []
+    if not args.val and args.val_split > 0:
+        n_val = max(1, round(len(train_eps) * args.val_split))
+        train_eps, val_eps = train_eps[:-n_val], train_eps[-n_val:]
     tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
                      warmup_steps=args.warmup, bf16=args.bf16, augment=not args.no_augment, seed=args.seed)
     print(f"training on {len(train_eps)} episodes ({sum(len(e.steps) for e in train_eps)} ticks), "
@@ -212,6 +241,40 @@ def cmd_train(args: argparse.Namespace) -> int:
         train(train_eps, val_eps, cfg, tc, args.out, log=log)
     print(f"checkpoint: {args.out}")
     return 0
+
+
+def cmd_annotate(args: argparse.Namespace) -> int:
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from arm_ros.annotate import AnnotateOptions, annotate
+    from arm_ros.engine import Engine
+    from arm_ros.models import resolve_model
+    from arm_ros.presets import load_preset
+
+    preset = load_preset(args.preset)
+    engine = Engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
+                    clip_path=args.clip_path)
+    opts = AnnotateOptions(mode=args.mode, progress_mode=args.progress_mode, horizon=args.horizon, rule=args.rule,
+                           fragment=args.fragment, emit_labels=args.label_confidence if args.emit_labels else None,
+                           plots=not args.no_plots, mcap=not args.no_mcap)
+    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source}
+    annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,
+                                     cache_dir=args.cache)
+    if annotations:
+        weights = pq.read_table(args.out / "awbc_weights.parquet", columns=["episode", "weight"]).to_pydict()
+        by_ep: dict[str, list[float]] = {}
+        for ep, w in zip(weights["episode"], weights["weight"]):
+            by_ep.setdefault(ep, []).append(w)
+        print(f"{'episode':32} {'ticks':>7} {'success':>8} {'final progress':>15} {'mean progress':>14} {'mean weight':>12}")
+        for a in annotations:
+            print(f"{a.episode:32} {int(a.valid.sum()):>3}/{len(a.valid):<3} {('yes' if a.success else 'no'):>8} "
+                  f"{a.progress[-1]:15.2f} {a.progress.mean():14.2f} {np.mean(by_ep[a.episode]):12.2f}")
+        print(f"{len(annotations)} episodes, {sum(a.success for a in annotations)} predicted successful, "
+              f"model {engine.model_id}, outputs in {args.out}/")
+    for bag, error in failures.items():
+        print(f"skipped {bag}: {error}", file=sys.stderr)
+    return 1 if failures else 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -263,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect, ("train", None): cmd_train,
-                ("eval", None): cmd_eval}
+                ("eval", None): cmd_eval, ("annotate", None): cmd_annotate}
     try:
         return handlers[(args.command, getattr(args, "sim_command", None))](args)
     except ArmError as exc:

@@ -11,6 +11,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+import numpy as np
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 
@@ -182,6 +183,13 @@ class EpisodeReader:
             elif rec.stamp_ns == prev.stamp_ns:
                 self._warn((key, "dup"), f"{self.path}: {topic} at {seconds(rec.recv_ns)}: duplicate "
                            f"header stamp {seconds(rec.stamp_ns)}")
+
+    def stream_stamps_ns(self, key: str) -> np.ndarray:
+        """Times (per stamp_source) of every message of a stream, read without decoding them."""
+        _, _, conns = self.streams[key]
+        times = [header_stamp_ns(raw) if self.stamp_source == "header" else recv
+                 for _, recv, raw in self._reader.messages(conns)]
+        return np.asarray(times, dtype=np.int64)
 
     def first_tick_ns(self) -> int:
         """The first instant at which every stream has a message (ticks start there)."""

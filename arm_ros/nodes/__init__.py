@@ -1,0 +1,1 @@
+"""Thin rclpy adapters over the ROS-free core: each node is parameters -> core call -> topics."""

@@ -1,0 +1,92 @@
+"""bag_annotator: the offline annotator as a ROS node.
+
+Takes the same inputs as `arm annotate` as parameters, annotates as fast as it can (the same
+`arm_ros.annotate` code), optionally publishes each episode's ArmReward stream on `~/reward` for
+visualisation, then exits (status 0, or 1 if a bag failed).
+
+    ros2 run arm_ros bag_annotator --ros-args -p paths:="['/data/demos']" -p out:=/data/annotations \\
+        -p preset:=trossen_aloha -p publish:=true
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from arm_ros.annotate import AnnotateOptions, EpisodeAnnotation, annotate, reward_messages
+from arm_ros.engine import Engine
+from arm_ros.errors import ArmError
+from arm_ros.models import resolve_model
+from arm_ros.presets import DEFAULT_PRESET, load_preset
+from arm_ros.ros_env import configure_dds
+from arm_ros.ros_msgs import to_ros_reward
+from arm_ros_msgs.msg import ArmReward
+
+
+class BagAnnotator(Node):
+    def __init__(self) -> None:
+        super().__init__("bag_annotator")
+        self.declare_parameter("paths", Parameter.Type.STRING_ARRAY)
+        self.declare_parameter("out", "annotations")
+        self.declare_parameter("model_path", "")
+        self.declare_parameter("preset", DEFAULT_PRESET)
+        self.declare_parameter("mode", "mimo")
+        self.declare_parameter("horizon", 32)
+        self.declare_parameter("rule", "awbc")
+        self.declare_parameter("publish", False)
+        self.declare_parameter("cache_dir", ".cache/arm_steps")
+        self.declare_parameter("threads", 0)
+        self.declare_parameter("publish_wait_s", 5.0)  # how long to wait for a subscriber before publishing
+        self.publisher = self.create_publisher(ArmReward, "~/reward", 100)
+        self.published = 0
+
+    def param(self, name: str):
+        return self.get_parameter(name).value
+
+    def run(self) -> int:
+        paths = self.param("paths")
+        if not paths:
+            self.get_logger().error("parameter 'paths' is empty: give bag directories, .mcap files or folders")
+            return 2
+        engine = Engine(resolve_model(self.param("model_path")), threads=self.param("threads") or None)
+        opts = AnnotateOptions(mode=self.param("mode"), horizon=self.param("horizon"), rule=self.param("rule"))
+        annotations, failures = annotate(paths, self.param("out"), engine, load_preset(self.param("preset")), opts,
+                                         cache_dir=self.param("cache_dir"),
+                                         on_episode=lambda a: self.publish_episode(a, engine.model_id))
+        for bag, error in failures.items():
+            self.get_logger().error(f"skipped {bag}: {error}")
+        self.get_logger().info(f"annotated {len(annotations)} bags into {self.param('out')}"
+                               f" ({self.published} ArmReward messages published)")
+        return 1 if failures else 0
+
+    def publish_episode(self, annotation: EpisodeAnnotation, model_id: str) -> None:
+        if not self.param("publish"):
+            return
+        deadline = self.get_clock().now() + Duration(seconds=self.param("publish_wait_s"))
+        while self.publisher.get_subscription_count() == 0 and self.get_clock().now() < deadline:
+            rclpy.spin_once(self, timeout_sec=0.05)
+        for _, msg in reward_messages(annotation, model_id):
+            self.publisher.publish(to_ros_reward(msg))
+            self.published += 1
+        self.publisher.wait_for_all_acked(Duration(seconds=5))  # reliable delivery before moving on
+
+
+def main(args: list[str] | None = None) -> None:
+    configure_dds()
+    rclpy.init(args=args)
+    node = BagAnnotator()
+    try:
+        code = node.run()
+    except ArmError as exc:
+        node.get_logger().error(str(exc))
+        code = 2
+    node.destroy_node()
+    rclpy.shutdown()
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()
