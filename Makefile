@@ -32,14 +32,17 @@ $(VENV)/.pkg-stamp: $(VENV)/.msgs-stamp setup.py package.xml
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $@
 
+# The main job on the bundled sample: annotate bags/ with the bundled model.
 demo: venv
-	$(VENV)/bin/arm demo
+	$(VENV)/bin/arm annotate bags/ --preset trossen_aloha --out out/demo
 
 test: venv
 	$(PY) -m pytest -q test
 
 bench: venv
 	$(PY) bench/io_bench.py
+	$(PY) bench/model_bench.py
+	$(PY) bench/annotate_bench.py
 
 clean:
 	rm -rf $(BUILD) $(VENV)

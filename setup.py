@@ -28,6 +28,7 @@ setup(
         "console_scripts": [
             "arm = arm_ros.cli:main",
             "bag_annotator = arm_ros.nodes.bag_annotator:main",
+            "reward_node = arm_ros.nodes.reward_node:main",
         ],
     },
 )

@@ -28,7 +28,7 @@ from arm_ros import awbc
 from arm_ros.bagio import BagWriter, EpisodeReader, find_bags
 from arm_ros.bagio.typestore import ARM_REWARD, header, stamp, typestore
 from arm_ros.engine import Engine
-from arm_ros.episode import NS
+from arm_ros.episode import DEFAULT_LATENCY_S, NS
 from arm_ros.errors import ArmError
 from arm_ros.labels import write_labels
 from arm_ros.plots import episode_plot, summary_plot
@@ -117,7 +117,7 @@ def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, o
     progress = np.zeros(n, np.float32)
     window_start = np.zeros(n, np.int64)
     session = engine.session()
-    running = RunningProgress(engine.cfg.ref_progress_steps, engine.cfg.regress_ratio, opts.progress_mode,
+    running = RunningProgress(engine.cfg.ref_progress_steps, engine.cfg.regress_fraction, opts.progress_mode,
                               opts.completion_threshold)
     history: list[int] = []
     for t in range(n):
@@ -144,7 +144,7 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
         probs[1:] = interval
         clean = np.where(np.isnan(interval).any(1, keepdims=True), [0.0, 1.0, 0.0], interval)
         progress = reconstruct(clean, np.nan_to_num(comp, nan=0.0), engine.cfg.ref_progress_steps,
-                               engine.cfg.regress_ratio, opts.progress_mode, opts.completion_threshold,
+                               engine.cfg.regress_fraction, opts.progress_mode, opts.completion_threshold,
                                opts.fragment)
         window_start = np.maximum(0, (np.arange(n) - 1) // (w - 1) * (w - 1))
         out.append((probs, comp, progress, window_start))
@@ -166,7 +166,8 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     """Annotate every bag under `paths` into `out`; returns the annotations and {bag: error} failures."""
     if opts.mode not in MODES:
         raise ArmError(f"mode must be one of {MODES}, got {opts.mode!r}")
-    sampling = {"rate_hz": engine.cfg.rate_hz, "max_age_s": 0.5, "stamp_source": "header", **(sampling or {})}
+    sampling = {"rate_hz": engine.cfg.rate_hz, "max_age_s": 0.5, "stamp_source": "header",
+                "latency_s": DEFAULT_LATENCY_S, **(sampling or {})}
     out = Path(out)
     parts = out / ".parts"
     parts.mkdir(parents=True, exist_ok=True)

@@ -109,7 +109,8 @@ class StageEngine(Engine):
         self.model = StageModel(cfg)
         self.model.load_state_dict(load_file(Path(path) / "model.safetensors"), strict=False)
         self.model.eval().to(self.device)
-        self.cfg, self.model_id, self.bf16 = cfg, model_id(path), False
+        self.cfg, self.model_id, self.bf16, self.task_index = cfg, model_id(path), False, 0
+        self.compiled, self._encode = False, self.model.encode_steps
 
 
 @torch.no_grad()

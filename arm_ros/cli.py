@@ -1,4 +1,4 @@
-"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`.
+"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`, `play`.
 
 Every error a user can cause (a bad path, a missing topic, a malformed preset) ends in one line
 on stderr and exit status 2, never a traceback.
@@ -32,6 +32,9 @@ EXAMPLES = {
   arm annotate demos/*.mcap --model models/my_arm --out out/demos --horizon 50
   arm annotate demos/ --mode causal --out out/causal        # exactly what the live node would publish
   arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo""",
+    "play": """examples:
+  arm play bags/episode_0900_regrasp --clock          # with use_sim_time on the nodes
+  arm play run1.mcap --rate 4 --topics /follower_left/joint_states""",
     "eval": """examples:
   arm eval data/sim_eval --preset trossen_aloha
   arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""",
@@ -46,6 +49,8 @@ def _add_sampling_args(p: argparse.ArgumentParser) -> None:
                    help="a tick is skipped when a stream's latest message is older than this (default: 0.5 s)")
     p.add_argument("--stamp-source", choices=("header", "receive"), default="header",
                    help="judge message times by header stamp or receive (bag log) time (default: header)")
+    p.add_argument("--latency", type=float, default=0.05, metavar="S",
+                   help="a message counts at tick t if received by t + S, as for the live node (default: 0.05 s)")
 
 
 def _add_model_args(p: argparse.ArgumentParser) -> None:
@@ -144,6 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sampling_args(an)
     _add_runtime_args(an)
 
+    pl = sub.add_parser("play", help="publish a bag's messages with their original timing (rclpy)",
+                        epilog=EXAMPLES["play"], formatter_class=argparse.RawDescriptionHelpFormatter)
+    pl.add_argument("bag", type=Path, help="a rosbag2 directory or .mcap file")
+    pl.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default: 1.0)")
+    pl.add_argument("--clock", action="store_true", help="publish bag time on /clock")
+    pl.add_argument("--topics", nargs="*", default=None, help="only these topics")
+    pl.add_argument("--wait", type=float, default=5.0, metavar="S",
+                    help="wait up to S seconds for a subscriber before starting (default: 5)")
+
     ins = sub.add_parser("inspect", help="show how a bag maps to the preset and its causal 1 Hz ticks",
                          epilog=EXAMPLES["inspect"], formatter_class=argparse.RawDescriptionHelpFormatter)
     ins.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
@@ -192,7 +206,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     for bag in bags:
         try:
             with EpisodeReader(bag, preset, rate_hz=args.rate_hz, max_age_s=args.max_age,
-                               stamp_source=args.stamp_source) as reader:
+                               stamp_source=args.stamp_source, latency_s=args.latency) as reader:
                 print(f"{bag}  ({(reader.end_ns - reader.start_ns) / NS:.1f} s, preset {preset.name})")
                 for key, (topic, msgtype, conns) in reader.streams.items():
                     print(f"  {key:28} {topic}  [{msgtype.split('/')[-1]}, {sum(c.msgcount for c in conns)} msgs]")
@@ -222,7 +236,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
                       rate_hz=args.rate_hz, d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
                       state_order=tuple(f"{s.topic}:{n}" for s in preset.state for n in (s.names or s.indices)))
-    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source}
+    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source,
+                "latency_s": args.latency}
     train_eps = load_episodes(args.paths, preset, size, args.cache, **sampling)
     val_eps = load_episodes(args.val, preset, size, args.cache, **sampling) if args.val else []
     if not args.val and args.val_split > 0:
@@ -258,7 +273,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     opts = AnnotateOptions(mode=args.mode, progress_mode=args.progress_mode, horizon=args.horizon, rule=args.rule,
                            fragment=args.fragment, emit_labels=args.label_confidence if args.emit_labels else None,
                            plots=not args.no_plots, mcap=not args.no_mcap)
-    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source}
+    sampling = {"rate_hz": args.rate_hz, "max_age_s": args.max_age, "stamp_source": args.stamp_source,
+                "latency_s": args.latency}
     annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,
                                      cache_dir=args.cache)
     if annotations:
@@ -277,6 +293,14 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
+def cmd_play(args: argparse.Namespace) -> int:
+    from arm_ros.nodes.player import play
+
+    sent = play(args.bag, args.rate, args.clock, args.topics, args.wait)
+    print(f"published {sent} messages from {args.bag}")
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import json
 
@@ -290,7 +314,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     engine = Engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
                     clip_path=args.clip_path)
     episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, rate_hz=args.rate_hz,
-                             max_age_s=args.max_age, stamp_source=args.stamp_source)
+                             max_age_s=args.max_age, stamp_source=args.stamp_source, latency_s=args.latency)
     preds, rate = predict(engine, episodes, args.mode)
     results = {"ARM": {**metrics(episodes, preds), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
@@ -326,7 +350,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect, ("train", None): cmd_train,
-                ("eval", None): cmd_eval, ("annotate", None): cmd_annotate}
+                ("eval", None): cmd_eval, ("annotate", None): cmd_annotate,
+                ("play", None): cmd_play}
     try:
         return handlers[(args.command, getattr(args, "sim_command", None))](args)
     except ArmError as exc:

@@ -61,13 +61,13 @@ def dataset_statistics(episodes: list[Episode]) -> dict:
     states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
     ok = [e for e in episodes if e.labels.success]
     ref = float(np.mean([(e.labels.labels == 1).sum() for e in ok])) if ok else 10.0
-    gains, losses = [], []
+    lost = []  # fraction of the progress lost in each regressive interval
     for e in episodes:
         if e.labels.progress is None:
             continue
-        dp = np.diff(e.labels.progress)
-        gains.extend(dp[e.labels.labels == 1])
-        losses.extend(-dp[e.labels.labels == -1])
-    ratio = float(np.mean(losses) / np.mean(gains)) if gains and losses else 1.0
+        p = e.labels.progress
+        idx = np.flatnonzero((e.labels.labels == -1) & (p[:-1] > 0.05))
+        lost.extend(np.clip((p[idx] - p[idx + 1]) / p[idx], 0, 1))
+    fraction = float(np.mean(lost)) if lost else 0.5
     return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple((states.std(0) + 1e-3).tolist()),
-            "ref_progress_steps": max(ref, 1.0), "regress_ratio": ratio}
+            "ref_progress_steps": max(ref, 1.0), "regress_fraction": fraction}

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from arm_ros.errors import ArmError
 from arm_ros.model.checkpoint import load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
 
@@ -25,7 +26,8 @@ ENCODE_BATCH = 64
 
 class Engine:
     def __init__(self, model_path: str | Path, *, device: str = "cpu", threads: int | None = None,
-                 precision: str = "fp32", clip_path: str | None = None, expect: dict | None = None) -> None:
+                 precision: str = "fp32", clip_path: str | None = None, expect: dict | None = None,
+                 compile: bool = False, task: str | None = None) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if threads:
@@ -35,17 +37,27 @@ class Engine:
         self.cfg = self.model.cfg
         self.model_id = model_id(model_path)
         self.bf16 = precision == "bf16"
+        if task and task not in self.cfg.tasks:
+            raise ArmError(f"{model_path}: task {task!r} is not one of the checkpoint's tasks {list(self.cfg.tasks)}")
+        self.task_index = self.cfg.tasks.index(task) if task else 0
         if self.bf16 and not self.model.encoder.trainable:
-            self.model.encoder.to(torch.bfloat16)
+            self.model.encoder.to(torch.bfloat16)  # a frozen encoder runs fastest cast, not autocast
+        # torch.compile specialises on shapes: batches are padded to ENCODE_BATCH so it compiles once
+        self.compiled = compile
+        self._encode = torch.compile(self.model.encode_steps, dynamic=False) if compile else self.model.encode_steps
 
     @torch.no_grad()
     def encode(self, images: np.ndarray) -> np.ndarray:
         """uint8 (N, cameras, H, W, 3) at cfg.image_size -> float32 (N, feature_dim)."""
         out = []
         for k in range(0, len(images), ENCODE_BATCH):
-            x = torch.from_numpy(np.ascontiguousarray(images[k:k + ENCODE_BATCH])).to(self.device)
+            chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
+            n = len(chunk)
+            if self.compiled and n < ENCODE_BATCH:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], ENCODE_BATCH - n, axis=0)])
+            x = torch.from_numpy(chunk).to(self.device)
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                out.append(self.model.encode_steps(x).float().cpu())
+                out.append(self._encode(x).float().cpu()[:n])
         return torch.cat(out).numpy() if out else np.zeros((0, self.model.encoder.feature_dim), np.float32)
 
     @torch.no_grad()
@@ -54,7 +66,8 @@ class Engine:
         f = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32)).to(self.device)
         s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)).to(self.device)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            interval, completion = self.model(f, s, torch.zeros(len(f), dtype=torch.long, device=self.device))
+            task = torch.full((len(f),), self.task_index, dtype=torch.long, device=self.device)
+            interval, completion = self.model(f, s, task)
         return (torch.softmax(interval.float(), -1).cpu().numpy(), torch.sigmoid(completion.float()).cpu().numpy())
 
     def mimo(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]

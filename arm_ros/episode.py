@@ -2,8 +2,13 @@
 
 At each tick t, every stream contributes its latest message at or before t; a tick is invalid
 when any stream's latest message is older than `max_age_s`. "At or before" is judged by the
-message's header stamp or by its receive time (the bag's log time), per `stamp_source`; in both
-modes only messages received by t count, so an offline pass sees exactly what a live node could.
+message's header stamp or by its receive time (the bag's log time), per `stamp_source`.
+
+Causality: a message counts only if it was received by t + `latency_s`. A live node cannot see a
+frame stamped at t before it arrives, so it evaluates tick t at t + latency_s (50 ms by default,
+more than transport takes on one host); the offline reader applies the same rule to the bag's
+receive times, which is why a bag annotated offline gives what the node publishes live. In
+receive-time mode the allowance is moot (a message received after t is after t).
 """
 from __future__ import annotations
 
@@ -44,14 +49,15 @@ def header_stamp_ns(raw: bytes | memoryview) -> int:
     return sec * NS + nanosec
 
 
-def pick_latest(records: Iterable[Record], t_ns: int, max_age_ns: int, stamp_source: str) -> Record | None:
-    """The latest record received by t whose time is at or before t and not older than max_age.
+def pick_latest(records: Iterable[Record], t_ns: int, max_age_ns: int, stamp_source: str,
+                latency_ns: int = 0) -> Record | None:
+    """The latest record received by t + latency whose time is at or before t and not older than max_age.
 
     Ties (duplicate stamps) go to the one received last, as a live subscriber would keep it.
     """
     best: Record | None = None
     for rec in records:
-        if rec.recv_ns > t_ns:
+        if rec.recv_ns > t_ns + latency_ns:
             continue
         time = rec.time(stamp_source)
         if time > t_ns or t_ns - time > max_age_ns:
@@ -110,6 +116,8 @@ class Tick:
     state: np.ndarray | None = None  # (14,) float32
     stamps_ns: dict[str, int] = field(default_factory=dict)  # stream -> time of the message used
     problem: str | None = None
+    problem_key: str | None = None  # the stream (or state topic) at fault
+    problem_kind: str | None = None  # "stale", "state" or the decoder's error class
 
     @property
     def valid(self) -> bool:
@@ -127,6 +135,9 @@ def stream_names(preset: Preset) -> list[str]:
 
 def seconds(t_ns: int) -> str:
     return f"{t_ns / NS:.3f} s"
+
+
+DEFAULT_LATENCY_S = 0.05
 
 
 def max_age_ns(max_age_s: float) -> int:

@@ -40,7 +40,7 @@ def predict(engine: Engine, episodes: list[Episode], mode: str = "expected") -> 
     for probs, comp in raw:
         clean = np.nan_to_num(probs, nan=0.0)
         clean[np.isnan(probs).any(1)] = (0, 1, 0)  # unknown intervals count as stagnant
-        progress = reconstruct(clean, np.nan_to_num(comp, nan=0.0), cfg.ref_progress_steps, cfg.regress_ratio, mode)
+        progress = reconstruct(clean, np.nan_to_num(comp, nan=0.0), cfg.ref_progress_steps, cfg.regress_fraction, mode)
         preds.append(EpisodePrediction(probs, comp, progress))
     n_steps = sum(len(e.steps) for e in episodes)
     return preds, n_steps / seconds

@@ -37,6 +37,9 @@ class Preset:
     cameras: dict[str, str]  # camera name (CAMERAS) -> base topic
     state: tuple[StateSource, ...]  # left arm first, then right arm
     leader: tuple[str, ...] = field(default=())  # leader-arm JointState topics (takeover detection)
+    # what the live node subscribes to per camera: "raw" (TOPIC, Image) or "compressed"
+    # (TOPIC/compressed, CompressedImage); bag readers take whichever the recording has
+    transport: dict[str, str] = field(default_factory=lambda: dict.fromkeys(CAMERAS, "raw"))
 
     @property
     def camera_topics(self) -> list[str]:
@@ -86,6 +89,11 @@ def parse_preset(data: object, source: str = "<preset>") -> Preset:
         if bool(names) == bool(indices):
             raise PresetError(f"{source}: state[{i}] ({item['topic']}) needs either 'names' or 'indices'")
         sources.append(StateSource(topic=str(item["topic"]), indices=indices, names=names))
+    transport = data.get("transport") or {}
+    if isinstance(transport, str):
+        transport = dict.fromkeys(CAMERAS, transport)
+    if not isinstance(transport, dict) or set(transport) - set(CAMERAS) or set(transport.values()) - {"raw", "compressed"}:
+        raise PresetError(f"{source}: 'transport' must map cameras to raw or compressed")
     total = sum(s.size for s in sources)
     if total != STATE_DIM:
         raise PresetError(f"{source}: state selects {total} values, ARM needs {STATE_DIM}")
@@ -94,4 +102,5 @@ def parse_preset(data: object, source: str = "<preset>") -> Preset:
         cameras={c: str(cameras[c]) for c in CAMERAS},
         state=tuple(sources),
         leader=tuple(str(t) for t in data.get("leader") or ()),
+        transport={c: str(transport.get(c, "raw")) for c in CAMERAS},
     )

@@ -15,6 +15,7 @@ import numpy as np
 
 from arm_ros.atomic import atomic_path
 from arm_ros.bagio import EpisodeReader
+from arm_ros.episode import DEFAULT_LATENCY_S
 from arm_ros.presets import CAMERAS, Preset
 
 
@@ -40,11 +41,11 @@ def _cache_key(bag: Path, preset: Preset, params: dict) -> str:
 
 
 def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, rate_hz: float = 1.0,
-               max_age_s: float = 0.5, stamp_source: str = "header", cache_dir: str | Path | None = None
-               ) -> EpisodeSteps:
+               max_age_s: float = 0.5, stamp_source: str = "header", latency_s: float = DEFAULT_LATENCY_S,
+               cache_dir: str | Path | None = None) -> EpisodeSteps:
     bag = Path(bag)
     params = {"image_size": list(image_size), "rate_hz": rate_hz, "max_age_s": max_age_s,
-              "stamp_source": stamp_source, "v": 1}
+              "stamp_source": stamp_source, "latency_s": latency_s, "v": 1}
     cache = None
     if cache_dir is not None:
         cache = Path(cache_dir) / f"{bag.name}-{_cache_key(bag, preset, params)}.npz"
@@ -54,7 +55,7 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
                                     z["newest_ns"], list(z["warnings"]))
     w, h = image_size
     with EpisodeReader(bag, preset, rate_hz=rate_hz, max_age_s=max_age_s, stamp_source=stamp_source,
-                       image_size=(w, h)) as reader:
+                       latency_s=latency_s, image_size=(w, h)) as reader:
         ticks = list(reader.ticks())
         warnings = list(reader.warnings)
         name = reader.name

@@ -23,11 +23,11 @@ def test_round_trip(tmp_path: Path, trossen, storage: str, encoding: str):
     bag = write_synthetic(tmp_path / "ep", trossen, spec)
     with EpisodeReader(bag, trossen, max_age_s=0.5) as reader:
         ticks = list(reader.ticks())
-    # frames at 0.0 .. 2.9 s received 2 ms late: the first tick is at 2 ms, then every second
-    assert [round((t.t_ns - spec.start_ns) / NS, 3) for t in ticks] == [0.002, 1.002, 2.002]
+    # frames at 0.0 .. 2.9 s received 2 ms late (within the 50 ms allowance): ticks on the stamps
+    assert [round((t.t_ns - spec.start_ns) / NS, 3) for t in ticks] == [0.0, 1.0, 2.0]
     assert all(t.valid for t in ticks), [t.problem for t in ticks]
     for tick in ticks:
-        k = round((tick.t_ns - spec.latency_ns - spec.start_ns) / NS * spec.camera_hz)
+        k = round((tick.t_ns - spec.start_ns) / NS * spec.camera_hz)
         for c, cam in enumerate(CAMERAS):
             img = tick.images[cam]
             assert img.shape == (spec.height, spec.width, 3) and img.dtype == np.uint8
@@ -37,7 +37,7 @@ def test_round_trip(tmp_path: Path, trossen, storage: str, encoding: str):
             else:
                 assert np.abs(img.astype(int) - expected).mean() <= (6 if encoding == "jpeg" else 0)
         t_state = tick.stamps_ns["/follower_left/joint_states"]
-        assert t_state == tick.t_ns - spec.latency_ns  # the 50 Hz sample at the tick
+        assert t_state == tick.t_ns  # the 50 Hz sample stamped at the tick
         assert np.allclose(tick.state, [joint_value(j, t_state) for j in range(14)], atol=1e-6)
 
 
@@ -189,3 +189,15 @@ def test_writer_is_atomic(tmp_path: Path, trossen):
             writer.write("/x", NS, joint_state_msg(NS, ["a"], [1.0]))
             raise RuntimeError("interrupted")
     assert not dest.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_messages_arriving_after_the_latency_allowance_are_not_used(tmp_path: Path, trossen):
+    """A frame stamped at the tick but received 80 ms later was not available to a live node."""
+    spec = SyntheticSpec(latency_ns=80_000_000)
+    bag = write_synthetic(tmp_path / "ep", trossen, spec)
+    with EpisodeReader(bag, trossen, latency_s=0.05) as reader:
+        tick = list(reader.ticks())[1]
+    assert tick.stamps_ns["high"] == tick.t_ns - NS // 10  # the previous frame, already received
+    with EpisodeReader(bag, trossen, latency_s=0.1) as reader:
+        tick = list(reader.ticks())[1]
+    assert tick.stamps_ns["high"] == tick.t_ns

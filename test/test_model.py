@@ -10,6 +10,7 @@ import torch
 
 from arm_ros.errors import ArmError
 from arm_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from arm_ros.model.clip_random import save_random_clip
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE, arm_loss, focal_loss
 from arm_ros.model.network import ArmModel
@@ -113,9 +114,7 @@ def test_checkpoint_mismatch_names_the_field(tmp_path: Path):
 
 
 def test_clip_encoder_from_a_hugging_face_directory(tmp_path: Path):
-    from clip_fixtures import save_tiny_clip
-
-    clip_dir = save_tiny_clip(tmp_path / "tiny_clip", image_size=32)
+    clip_dir = save_random_clip(tmp_path / "tiny_clip")
     model = small_model(encoder="clip", clip_path=str(clip_dir), image_size=(32, 32))
     feats, state, task = inputs(model)
     assert feats.shape == (2, 5, 3 * 16)
@@ -135,15 +134,13 @@ def test_clip_encoder_from_a_hugging_face_directory(tmp_path: Path):
 @pytest.mark.parametrize("problem, match", [("missing", "needs clip_path"), ("empty", "no config.json"),
                                             ("size", "CLIP takes 32x32 images")])
 def test_clip_path_errors(tmp_path: Path, problem: str, match: str):
-    from clip_fixtures import save_tiny_clip
-
     if problem == "missing":
         kw = {"clip_path": ""}
     elif problem == "empty":
         (tmp_path / "empty").mkdir()
         kw = {"clip_path": str(tmp_path / "empty")}
     else:
-        kw = {"clip_path": str(save_tiny_clip(tmp_path / "c", 32)), "image_size": (64, 64)}
+        kw = {"clip_path": str(save_random_clip(tmp_path / "c")), "image_size": (64, 64)}
     with pytest.raises(ArmError, match=match):
         ArmModel(ModelConfig(**{**SMALL, "encoder": "clip", **kw}))
 

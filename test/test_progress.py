@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arm_ros.progress import RunningProgress, increments, reconstruct
+from arm_ros.progress import RunningProgress, accumulate, class_weights, reconstruct
 
 P, S, R = [0, 0, 1], [0, 1, 0], [1, 0, 0]
 
@@ -25,8 +25,9 @@ def test_a_drop_makes_progress_dip_and_recover():
     p = probs(P, P, P, P, R, P, P, P, P)
     comp = np.zeros(10)
     comp[-1] = 0.9
-    out = reconstruct(p, comp, ref_steps=6, regress_ratio=2.0)
-    assert out[4] > out[5]  # the regression shows
+    out = reconstruct(p, comp, ref_steps=6, regress_fraction=0.5)
+    assert np.isclose(out[5], out[4] / 2)  # the regressive second loses half the progress
+    assert out[4] > out[5]
     assert out[-1] == 1 and np.all(np.diff(out[5:]) > 0)
 
 
@@ -41,8 +42,8 @@ def test_a_stall_keeps_progress_flat():
 
 def test_failed_episode_is_scaled_by_reference_steps():
     p = probs(P, P, P, S, R)
-    out = reconstruct(p, np.zeros(6), ref_steps=10, regress_ratio=1.0)
-    assert np.allclose(out, [0, 0.1, 0.2, 0.3, 0.3, 0.2])
+    out = reconstruct(p, np.zeros(6), ref_steps=10, regress_fraction=0.5)
+    assert np.allclose(out, [0, 0.1, 0.2, 0.3, 0.3, 0.15])
 
 
 def test_progress_stays_in_unit_interval():
@@ -50,13 +51,14 @@ def test_progress_stays_in_unit_interval():
     assert out.min() == 0 and out.max() == 1
 
 
-def test_expected_vs_argmax_increments():
-    p = probs([0.2, 0.3, 0.5])
-    assert np.isclose(increments(p, 1.0, "expected")[0], 0.3)
-    assert increments(p, 1.0, "argmax")[0] == 1.0
-    assert increments(probs([0.6, 0.3, 0.1]), 2.0, "argmax")[0] == -2.0
+def test_expected_vs_argmax_accumulation():
+    p = probs([0, 0, 1], [0.2, 0.3, 0.5])
+    assert np.allclose(class_weights(p, "expected")[1], [0.2, 0.5])
+    assert np.allclose(class_weights(p, "argmax")[1], [0, 1])
+    assert np.allclose(accumulate(p, 0.5, "expected"), [0, 1, 1 * (1 - 0.5 * 0.2) + 0.5])
+    assert np.allclose(accumulate(probs([0, 0, 1], [0.6, 0.3, 0.1]), 0.5, "argmax"), [0, 1, 0.5])
     with pytest.raises(ValueError):
-        increments(p, 1.0, "median")
+        class_weights(p, "median")
 
 
 def test_fragment_counts_back_from_the_anchor():
@@ -72,15 +74,15 @@ def test_fragment_counts_back_from_the_anchor():
 def test_after_completion_only_losses_count():
     p = probs(P, P, P, R)
     comp = np.array([0, 0, 0.9, 0.2, 0.1])
-    out = reconstruct(p, comp, ref_steps=10)
-    assert out[2] == 1 and out[3] == 1 and out[4] == 0.5
+    out = reconstruct(p, comp, ref_steps=10, regress_fraction=0.5)
+    assert out[2] == 1 and out[3] == 1 and out[4] == 0.25  # raw 3 -> 1.5 below the best, scale 2
 
 
 def test_running_progress_snaps_clamps_and_resets():
-    run = RunningProgress(ref_steps=4)
+    run = RunningProgress(ref_steps=4, regress_fraction=1.0)
     assert run.update(None, 0.0) == 0.0
     assert run.update(np.array(P), 0.0) == 0.25
-    assert run.update(np.array(R), 0.0) == 0.0
+    assert run.update(np.array(R), 0.0) == 0.0  # everything lost
     assert run.update(np.array(R), 0.0) == 0.0  # never below 0
     assert run.update(np.array(S), 0.7) == 1.0  # confident completion
     assert run.update(np.array(P), 0.1) == 1.0  # never above 1

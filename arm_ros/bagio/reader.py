@@ -6,7 +6,6 @@ there) and decodes only the one message per stream that the sampler picks.
 from __future__ import annotations
 
 import logging
-import struct
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -15,23 +14,22 @@ import numpy as np
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 
-from arm_ros.bagio.images import decode_image
 from arm_ros.bagio.recover import SalvagedBag, salvage
 from arm_ros.bagio.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, typestore
 from arm_ros.episode import (
+    DEFAULT_LATENCY_S,
     NS,
     STAMP_SOURCES,
     Record,
     Tick,
-    assemble_state,
     header_stamp_ns,
     max_age_ns,
-    pick_latest,
     seconds,
     tick_times,
 )
-from arm_ros.errors import ArmError, BagError, StateError
+from arm_ros.errors import ArmError, BagError
 from arm_ros.presets import CAMERAS, Preset
+from arm_ros.bagio.sampler import TickSampler
 
 log = logging.getLogger("arm_ros.bag")
 
@@ -75,6 +73,7 @@ class EpisodeReader:
         rate_hz: float = 1.0,
         max_age_s: float = 0.5,
         stamp_source: str = "header",
+        latency_s: float = DEFAULT_LATENCY_S,
         image_size: tuple[int, int] | None = None,
     ) -> None:
         if stamp_source not in STAMP_SOURCES:
@@ -85,12 +84,16 @@ class EpisodeReader:
         self.rate_hz = rate_hz
         self.max_age_ns = max_age_ns(max_age_s)
         self.stamp_source = stamp_source
+        self.latency_ns = round(latency_s * NS) if stamp_source == "header" else 0
         self.image_size = image_size
         self.warnings: list[str] = []
         self._warned: set[tuple[str, str]] = set()
         self._store = typestore()
         self._reader = self._open()
         self.streams = self._resolve_streams()
+        self._sampler = TickSampler(preset, {k: v[0] for k, v in self.streams.items()}, max_age_ns=self.max_age_ns,
+                                    stamp_source=stamp_source, latency_ns=self.latency_ns, image_size=image_size,
+                                    source=str(self.path), warn=self._warn)
 
     def _open(self) -> Reader | SalvagedBag:
         try:
@@ -192,14 +195,15 @@ class EpisodeReader:
         return np.asarray(times, dtype=np.int64)
 
     def first_tick_ns(self) -> int:
-        """The first instant at which every stream has a message (ticks start there)."""
+        """Ticks start at the first instant at which every stream has a message: the latest of
+        the streams' first times (stamps or receive times, per stamp_source)."""
         firsts = []
         for key, (topic, _, conns) in self.streams.items():
             try:
                 _, recv_ns, raw = next(self._reader.messages(conns))
             except StopIteration:
                 raise BagError(f"{self.path}: topic {topic} has no messages") from None
-            firsts.append(max(recv_ns, header_stamp_ns(raw) if self.stamp_source == "header" else recv_ns))
+            firsts.append(header_stamp_ns(raw) if self.stamp_source == "header" else recv_ns)
         return max(firsts)
 
     def tick_times(self) -> list[int]:
@@ -210,7 +214,7 @@ class EpisodeReader:
         times = self.tick_times()
         for index, t_ns in enumerate(times):
             try:
-                records = self._records(t_ns - self.max_age_ns, t_ns + 1)
+                records = self._records(t_ns - self.max_age_ns, t_ns + self.latency_ns + 1)
             except _READ_ERRORS as exc:
                 if isinstance(exc, ArmError):
                     raise
@@ -220,49 +224,10 @@ class EpisodeReader:
             yield self._tick(index, t_ns, records)
 
     def _tick(self, index: int, t_ns: int, records: dict[str, list[Record]]) -> Tick:
-        tick = Tick(index=index, t_ns=t_ns)
-        picked: dict[str, Record] = {}
-        for key, (topic, _, _) in self.streams.items():
+        for key in self.streams:
             self._check_order(key, records.get(key, []))
-            rec = pick_latest(records.get(key, []), t_ns, self.max_age_ns, self.stamp_source)
-            if rec is None:
-                tick.problem = f"{topic} stale (no message in the {self.max_age_ns / NS:.2f} s before the tick)"
-                self._warn((key, "stale"), f"{self.path}: {topic} at {seconds(t_ns)}: {tick.problem}; "
-                           "such ticks are skipped")
-                return tick
-            picked[key] = rec
-            tick.stamps_ns[key] = rec.time(self.stamp_source)
-        try:
-            for cam in CAMERAS:
-                topic, msgtype, _ = self.streams[cam]
-                msg = self._decode(picked[cam], msgtype, topic, t_ns)
-                tick.images[cam] = self._guard(topic, t_ns, lambda m=msg: decode_image(m, self.image_size))
-            states = [self._decode(picked[s.topic], JOINT_STATE, s.topic, t_ns) for s in self.preset.state]
-            tick.state = self._guard("state", t_ns, lambda: assemble_state(states, self.preset.state))
-        except _TickProblem as problem:
-            tick.problem = str(problem)
-            tick.images.clear()
-        return tick
-
-    def _decode(self, rec: Record, msgtype: str, topic: str, t_ns: int) -> object:
-        return self._guard(topic, t_ns, lambda: self._store.deserialize_cdr(rec.raw, msgtype))
-
-    def _guard(self, topic: str, t_ns: int, fn):  # noqa: ANN001, ANN202 - tiny local helper
-        """Run fn; turn a bad message into a tick problem (warned once per topic and kind)."""
-        try:
-            return fn()
-        except StateError as exc:
-            text = f"{self.path}: {exc.topic} at {seconds(t_ns)}: {exc.what}"
-            self._warn((exc.topic, "state"), text + "; such ticks are skipped")
-            raise _TickProblem(text) from None
-        except (ArmError, AssertionError, ValueError, struct.error, IndexError) as exc:
-            text = f"{self.path}: {topic} at {seconds(t_ns)}: {exc}"
-            self._warn((topic, type(exc).__name__), text + "; such ticks are skipped")
-            raise _TickProblem(text) from None
-
-
-class _TickProblem(Exception):
-    """Internal: one tick cannot be used; the message says why."""
+        return self._sampler.build(index, t_ns, records,
+                                   lambda key, rec: self._store.deserialize_cdr(rec.raw, self.streams[key][1]))
 
 
 __all__ = ["EpisodeReader", "find_bags"]

@@ -29,7 +29,7 @@ class ModelConfig:
     state_mean: tuple[float, ...] = field(default_factory=lambda: (0.0,) * STATE_DIM)
     state_std: tuple[float, ...] = field(default_factory=lambda: (1.0,) * STATE_DIM)
     ref_progress_steps: float = 10.0  # mean number of progressive steps in successful episodes
-    regress_ratio: float = 1.0  # mean progress lost per regressive step, in progressive steps
+    regress_fraction: float = 0.5  # mean fraction of the progress lost in one regressive step
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,0 +1,95 @@
+"""`arm play BAG`: publish a bag's messages with their original timing (or faster), like
+`ros2 bag play`, so anyone can feed the reward node a recording without ros2cli.
+
+Messages go out as their recorded CDR bytes (nothing is decoded), on reliable publishers (which
+best-effort subscribers match too). With `--clock`, bag time is published on /clock so nodes
+started with use_sim_time run on the recording's clock.
+"""
+from __future__ import annotations
+
+import importlib
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosbags.rosbag2 import Reader
+from rosgraph_msgs.msg import Clock
+
+from arm_ros.episode import NS
+from arm_ros.errors import BagError
+
+CLOCK_PERIOD_S = 0.01
+
+
+def message_class(msgtype: str) -> type:
+    """'sensor_msgs/msg/Image' -> sensor_msgs.msg.Image (the rclpy class)."""
+    pkg, kind, name = msgtype.split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError):
+        raise BagError(f"message type {msgtype} is not installed for rclpy") from None
+
+
+class BagPlayer(Node):
+    def __init__(self, bag: Path, rate: float = 1.0, clock: bool = False, topics: list[str] | None = None) -> None:
+        super().__init__("arm_bag_player")
+        if rate <= 0:
+            raise BagError(f"rate must be positive, got {rate}")
+        self.bag, self.rate, self.topics = Path(bag), rate, topics
+        try:
+            self.reader = Reader(self.bag)
+            self.reader.open()
+        except Exception as exc:  # rosbags raises several types for unreadable bags
+            raise BagError(f"{self.bag}: cannot open bag: {exc}") from None
+        self.connections = [c for c in self.reader.connections if not topics or c.topic in topics]
+        self.publishers_by_topic = {c.topic: self.create_publisher(message_class(c.msgtype), c.topic, QoSProfile(depth=10))
+                                    for c in self.connections}
+        self.clock_pub = self.create_publisher(Clock, "/clock", 10) if clock else None
+
+    def _publish_clock(self, t_ns: int) -> None:
+        if self.clock_pub is not None:
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = t_ns // NS, t_ns % NS
+            self.clock_pub.publish(msg)
+
+    def wait_for_subscribers(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not any(p.get_subscription_count() for p in self.publishers_by_topic.values()):
+            time.sleep(0.05)
+
+    def play(self) -> int:
+        """Publish everything in bag-time order; return the number of messages sent."""
+        start_bag = self.reader.start_time
+        start_wall = time.monotonic()
+        sent = 0
+        self._publish_clock(start_bag)
+        for conn, t_ns, raw in self.reader.messages(self.connections):
+            due = start_wall + (t_ns - start_bag) / NS / self.rate
+            while (wait := due - time.monotonic()) > 0:  # keep /clock moving while we wait
+                time.sleep(min(wait, CLOCK_PERIOD_S))
+                self._publish_clock(start_bag + int((time.monotonic() - start_wall) * self.rate * NS))
+            self._publish_clock(t_ns)
+            self.publishers_by_topic[conn.topic].publish(bytes(raw))
+            sent += 1
+        return sent
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+def play(bag: Path, rate: float, clock: bool, topics: list[str] | None, wait_s: float) -> int:
+    from arm_ros.ros_env import configure_dds
+
+    configure_dds()
+    rclpy.init()
+    player = BagPlayer(bag, rate, clock, topics)
+    try:
+        player.wait_for_subscribers(wait_s)
+        return player.play()
+    finally:
+        time.sleep(0.2)  # let the last messages leave before the participant goes away
+        player.close()
+        player.destroy_node()
+        rclpy.shutdown()

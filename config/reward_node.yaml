@@ -1,0 +1,15 @@
+# Parameters of reward_node (ros2 run arm_ros reward_node --ros-args --params-file config/reward_node.yaml)
+reward_node:
+  ros__parameters:
+    model_path: ""            # checkpoint directory; empty = the bundled model
+    preset: agilex            # topic preset name or YAML path (config/presets/)
+    transport: ""             # raw | compressed for every camera; empty = as the preset says
+    rate_hz: 0.0              # tick rate; 0 = the checkpoint's (1 Hz for the paper's model)
+    max_age: 0.5              # s; a tick is skipped when a stream's latest message is older
+    latency: 0.05             # s; tick t is evaluated at t + latency with what has arrived
+    stamp_source: header      # header | receive
+    device: cpu               # cpu | cuda
+    precision: fp32           # fp32 | bf16
+    threads: 0                # torch CPU threads; 0 = torch's default
+    task: ""                  # task instruction; empty = the checkpoint's first task
+    episode_start_topic: ""   # std_msgs/Empty topic that resets progress; empty = none
