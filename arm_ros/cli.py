@@ -1,4 +1,5 @@
-"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`, `play`.
+"""`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`, `play`,
+`monitor`.
 
 Every error a user can cause (a bad path, a missing topic, a malformed preset) ends in one line
 on stderr and exit status 2, never a traceback.
@@ -35,6 +36,10 @@ EXAMPLES = {
     "play": """examples:
   arm play bags/episode_0900_regrasp --clock          # with use_sim_time on the nodes
   arm play run1.mcap --rate 4 --topics /follower_left/joint_states""",
+    "monitor": """examples:
+  arm annotate data/sim_eval --preset trossen_aloha --out out/eval --mode causal
+  arm monitor data/sim_eval --annotations out/eval --out out/monitor
+  arm monitor data/sim_eval --annotations out/eval --out out/m2 --regress-k 3 --drop-delta 0.3""",
     "eval": """examples:
   arm eval data/sim_eval --preset trossen_aloha
   arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""",
@@ -157,6 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--topics", nargs="*", default=None, help="only these topics")
     pl.add_argument("--wait", type=float, default=5.0, metavar="S",
                     help="wait up to S seconds for a subscriber before starting (default: 5)")
+
+    mo = sub.add_parser("monitor", help="replay the DAgger intervention rules over annotated bags",
+                        epilog=EXAMPLES["monitor"], formatter_class=argparse.RawDescriptionHelpFormatter)
+    mo.add_argument("paths", nargs="+", metavar="PATH", help="the bags that were annotated")
+    mo.add_argument("--annotations", type=Path, required=True, help="the `arm annotate` output folder")
+    mo.add_argument("--out", type=Path, required=True, help="where interventions.parquet goes")
+    from arm_ros.monitor import MonitorConfig
+
+    defaults = MonitorConfig()
+    for name in ("regress_k", "regress_n", "raise_ticks", "clear_ticks"):
+        mo.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+    for name in ("drop_delta", "stagnant_s", "completion_threshold"):
+        mo.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
 
     ins = sub.add_parser("inspect", help="show how a bag maps to the preset and its causal 1 Hz ticks",
                          epilog=EXAMPLES["inspect"], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -301,6 +319,28 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from dataclasses import fields
+
+    from arm_ros.monitor import MonitorConfig
+    from arm_ros.monitor_offline import replay, score, write_interventions
+
+    cfg = MonitorConfig(**{f.name: getattr(args, f.name) for f in fields(MonitorConfig)})
+    results = replay(args.paths, args.annotations, cfg)
+    path = write_interventions(args.out / "interventions.parquet", results)
+    print(f"{'episode':32} {'labelled':>9} {'requests':>9} {'first request':>14}")
+    for r in results:
+        first = f"{(r.requests[0].t_ns - r.failure_ns) / 1e9:+.0f} s" if r.requests and r.failure_ns else (
+            r.requests[0].reason if r.requests else "-")
+        label = "-" if r.failed is None else ("regress" if r.failed else "clean")
+        print(f"{r.episode:32} {label:>9} {len(r.requests):>9} {first:>14}")
+    s = score(results)
+    print(f"recall {s['recall']:.2f}, precision {s['precision']:.2f}, false alarms per clean episode "
+          f"{s['false_alarms_per_clean_episode']:.2f}, detection delay median {s['delay_s_median']:.1f} s "
+          f"(max {s['delay_s_max']:.1f} s) after the first regressive second; written {path}")
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import json
 
@@ -351,7 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect, ("train", None): cmd_train,
                 ("eval", None): cmd_eval, ("annotate", None): cmd_annotate,
-                ("play", None): cmd_play}
+                ("play", None): cmd_play, ("monitor", None): cmd_monitor}
     try:
         return handlers[(args.command, getattr(args, "sim_command", None))](args)
     except ArmError as exc:

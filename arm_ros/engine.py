@@ -42,7 +42,8 @@ class Engine:
         self.task_index = self.cfg.tasks.index(task) if task else 0
         if self.bf16 and not self.model.encoder.trainable:
             self.model.encoder.to(torch.bfloat16)  # a frozen encoder runs fastest cast, not autocast
-        # torch.compile specialises on shapes: batches are padded to ENCODE_BATCH so it compiles once
+        # torch.compile specialises on shapes: batches are padded to ENCODE_BATCH so it compiles for
+        # that shape and for single steps only
         self.compiled = compile
         self._encode = torch.compile(self.model.encode_steps, dynamic=False) if compile else self.model.encode_steps
 
@@ -53,7 +54,7 @@ class Engine:
         for k in range(0, len(images), ENCODE_BATCH):
             chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
             n = len(chunk)
-            if self.compiled and n < ENCODE_BATCH:
+            if self.compiled and 1 < n < ENCODE_BATCH:  # one step (the live node) has a shape of its own
                 chunk = np.concatenate([chunk, np.repeat(chunk[-1:], ENCODE_BATCH - n, axis=0)])
             x = torch.from_numpy(chunk).to(self.device)
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):

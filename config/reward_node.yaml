@@ -13,3 +13,4 @@ reward_node:
     threads: 0                # torch CPU threads; 0 = torch's default
     task: ""                  # task instruction; empty = the checkpoint's first task
     episode_start_topic: ""   # std_msgs/Empty topic that resets progress; empty = none
+    compile: false            # torch.compile the encoder at start-up (faster ticks with clip + bf16)

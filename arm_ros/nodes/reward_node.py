@@ -34,7 +34,7 @@ CHECK_PERIOD_S = 0.01  # how often the node looks whether the next tick is due
 BUFFER_S = 2.0  # messages older than max_age + this are dropped from the buffers
 PARAMS = {"model_path": "", "preset": DEFAULT_PRESET, "transport": "", "rate_hz": 0.0, "max_age": 0.5,
           "latency": 0.05, "stamp_source": "header", "device": "cpu", "precision": "fp32", "threads": 0,
-          "task": "", "episode_start_topic": ""}
+          "task": "", "episode_start_topic": "", "compile": False}
 
 
 def stamp_ns(stamp) -> int:
@@ -48,7 +48,7 @@ class RewardNode(Node):
             self.declare_parameter(name, default)
         p = {name: self.get_parameter(name).value for name in PARAMS}
         self.engine = Engine(resolve_model(p["model_path"]), device=p["device"], threads=p["threads"] or None,
-                             precision=p["precision"], task=p["task"] or None)
+                             precision=p["precision"], task=p["task"] or None, compile=p["compile"])
         self.preset = load_preset(p["preset"])
         cfg = self.engine.cfg
         self.period_ns = round(NS / (p["rate_hz"] or cfg.rate_hz))
@@ -87,6 +87,9 @@ class RewardNode(Node):
         self.skipped = 0
         self.problems: dict[str, str] = {}  # stream -> problem being reported (logged once until it clears)
         self.latency_s = 0.0
+        if p["compile"]:  # compile before the first tick, not during it
+            w, h = cfg.image_size
+            self.engine.encode(np.zeros((1, len(CAMERAS), h, w, 3), np.uint8))
         self.create_timer(CHECK_PERIOD_S, self.on_timer)
         self.get_logger().info(f"model {self.engine.model_id}, preset {self.preset.name}, "
                                f"{NS / self.period_ns:g} Hz, cameras {list(self.topics.values())[:3]}")
