@@ -29,6 +29,7 @@ setup(
             "arm = arm_ros.cli:main",
             "bag_annotator = arm_ros.nodes.bag_annotator:main",
             "reward_node = arm_ros.nodes.reward_node:main",
+            "intervention_monitor = arm_ros.nodes.intervention_monitor:main",
         ],
     },
 )

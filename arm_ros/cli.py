@@ -1,5 +1,5 @@
 """`arm`: the user's command line. Subcommands: `sim record`, `inspect`, `train`, `eval`, `annotate`, `play`,
-`monitor`.
+`monitor`, `cut`.
 
 Every error a user can cause (a bad path, a missing topic, a malformed preset) ends in one line
 on stderr and exit status 2, never a traceback.
@@ -176,6 +176,16 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("drop_delta", "stagnant_s", "completion_threshold"):
         mo.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(defaults, name))
 
+    cu = sub.add_parser("cut", help="cut the takeover segments of an intervention log out of a bag as fragments",
+                        epilog="examples:\n  arm cut rollout_07 --log interventions_log.parquet --out fragments/\n"
+                               "  arm annotate fragments/ --fragment --out out/fragments",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    cu.add_argument("bag", type=Path)
+    cu.add_argument("--log", type=Path, required=True, help="intervention_monitor's log (Parquet)")
+    cu.add_argument("--out", type=Path, required=True)
+    cu.add_argument("--episode", default=None, help="only takeovers logged for this episode name")
+    cu.add_argument("--margin", type=float, default=0.0, metavar="S", help="seconds added before and after")
+
     ins = sub.add_parser("inspect", help="show how a bag maps to the preset and its causal 1 Hz ticks",
                          epilog=EXAMPLES["inspect"], formatter_class=argparse.RawDescriptionHelpFormatter)
     ins.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
@@ -341,6 +351,17 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_cut(args: argparse.Namespace) -> int:
+    from arm_ros.fragments import cut_fragments, takeovers
+
+    segments = takeovers(args.log, args.episode)
+    if not segments:
+        raise ArmError(f"{args.log}: no completed takeover{' for ' + args.episode if args.episode else ''}")
+    for path in cut_fragments(args.bag, segments, args.out, args.margin):
+        print(path)
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import json
 
@@ -391,7 +412,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR, format="%(levelname)s %(message)s")
     handlers = {("sim", "record"): cmd_sim_record, ("inspect", None): cmd_inspect, ("train", None): cmd_train,
                 ("eval", None): cmd_eval, ("annotate", None): cmd_annotate,
-                ("play", None): cmd_play, ("monitor", None): cmd_monitor}
+                ("play", None): cmd_play, ("monitor", None): cmd_monitor,
+                ("cut", None): cmd_cut}
     try:
         return handlers[(args.command, getattr(args, "sim_command", None))](args)
     except ArmError as exc:

@@ -53,6 +53,12 @@ class BagWriter:
             self.add_topic(topic, msgtype)
         self._writer.write(self._connections[topic], t_ns, self._store.serialize_cdr(msg, msgtype))
 
+    def write_raw(self, topic: str, msgtype: str, t_ns: int, raw: bytes) -> None:
+        """Write an already serialised message (copying between bags without decoding)."""
+        if topic not in self._connections:
+            self.add_topic(topic, msgtype)
+        self._writer.write(self._connections[topic], t_ns, raw)
+
     def close(self) -> None:
         """Finish the bag and move it into place."""
         self._writer.close()

@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 25180000000
-    message_count: 3276
+    message_count: 2898
     path: episode_0900_regrasp.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
-  message_count: 3276
+  message_count: 2898
   relative_file_paths:
   - episode_0900_regrasp.mcap
   ros_distro: rosbags
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 252
+  - message_count: 126
     topic_metadata:
       name: /cam_high/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 252
+  - message_count: 126
     topic_metadata:
       name: /cam_left_wrist/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []
@@ -51,7 +51,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 252
+  - message_count: 126
     topic_metadata:
       name: /cam_right_wrist/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []

@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 13860000000
-    message_count: 1805
+    message_count: 1598
     path: episode_0901_drop.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
-  message_count: 1805
+  message_count: 1598
   relative_file_paths:
   - episode_0901_drop.mcap
   ros_distro: rosbags
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 139
+  - message_count: 70
     topic_metadata:
       name: /cam_high/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []
@@ -43,7 +43,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 139
+  - message_count: 70
     topic_metadata:
       name: /cam_left_wrist/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []
@@ -51,7 +51,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 139
+  - message_count: 70
     topic_metadata:
       name: /cam_right_wrist/camera/color/image_rect_raw/compressed
       offered_qos_profiles: []
