@@ -196,7 +196,7 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
                     frame_ns = reader.stream_stamps_ns(preset.state[0].topic)
                 if not steps.valid.any():
                     raise ArmError(f"{bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-                group.append((bag, name, part, steps, frame_ns, engine.encode(steps.images)))
+                group.append((bag, name, part, steps, frame_ns, engine.encode_cached(steps.images, steps.key, cache_dir)))
             except ArmError as exc:
                 failures[str(bag)] = str(exc)
                 log.error("%s", exc)

@@ -9,6 +9,7 @@ Step features are computed once per tick (`encode`); the aggregator then runs ei
 """
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from arm_ros.atomic import atomic_path
 from arm_ros.errors import ArmError
 from arm_ros.model.checkpoint import load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
@@ -37,6 +39,7 @@ class Engine:
         self.cfg = self.model.cfg
         self.model_id = model_id(model_path)
         self.bf16 = precision == "bf16"
+        self.encoder_id = self._encoder_id(precision)
         if task and task not in self.cfg.tasks:
             raise ArmError(f"{model_path}: task {task!r} is not one of the checkpoint's tasks {list(self.cfg.tasks)}")
         self.task_index = self.cfg.tasks.index(task) if task else 0
@@ -46,6 +49,30 @@ class Engine:
         # that shape and for single steps only
         self.compiled = compile
         self._encode = torch.compile(self.model.encode_steps, dynamic=False) if compile else self.model.encode_steps
+
+    def _encoder_id(self, precision: str) -> str:
+        """What step features depend on: the encoder's weights (or CLIP's path) and the precision."""
+        h = hashlib.sha256(precision.encode())
+        if self.model.encoder.trainable:
+            for name, tensor in sorted(self.model.encoder.state_dict().items()):
+                h.update(name.encode())
+                h.update(tensor.detach().cpu().numpy().tobytes())
+        else:
+            h.update(str(Path(self.cfg.clip_path).resolve()).encode())
+        return h.hexdigest()[:12]
+
+    def encode_cached(self, images: np.ndarray, key: str, cache_dir: str | Path | None) -> np.ndarray:
+        """encode(), memoised on disk per (steps key, encoder): re-annotating the same bags with a
+        new head (same encoder) reuses the features."""
+        if cache_dir is None or not key:
+            return self.encode(images)
+        path = Path(cache_dir) / "features" / f"{key}-{self.encoder_id}.npy"
+        if path.is_file():
+            return np.load(path)
+        feats = self.encode(images)
+        with atomic_path(path) as tmp, tmp.open("wb") as f:
+            np.save(f, feats)
+        return feats
 
     @torch.no_grad()
     def encode(self, images: np.ndarray) -> np.ndarray:

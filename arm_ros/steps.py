@@ -28,6 +28,7 @@ class EpisodeSteps:
     state: np.ndarray  # (N, 14) float32; zeros where invalid
     newest_ns: np.ndarray  # (N,) int64, newest input stamp of each tick
     warnings: list[str]
+    key: str = ""  # identifies the bag contents and sampling settings (cache key)
 
     def __len__(self) -> int:
         return len(self.tick_ns)
@@ -46,13 +47,14 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
     bag = Path(bag)
     params = {"image_size": list(image_size), "rate_hz": rate_hz, "max_age_s": max_age_s,
               "stamp_source": stamp_source, "latency_s": latency_s, "v": 1}
+    key = _cache_key(bag, preset, params)
     cache = None
     if cache_dir is not None:
-        cache = Path(cache_dir) / f"{bag.name}-{_cache_key(bag, preset, params)}.npz"
+        cache = Path(cache_dir) / f"{bag.name}-{key}.npz"
         if cache.is_file():
             with np.load(cache, allow_pickle=False) as z:
                 return EpisodeSteps(str(z["name"]), z["tick_ns"], z["valid"], z["images"], z["state"],
-                                    z["newest_ns"], list(z["warnings"]))
+                                    z["newest_ns"], list(z["warnings"]), key)
     w, h = image_size
     with EpisodeReader(bag, preset, rate_hz=rate_hz, max_age_s=max_age_s, stamp_source=stamp_source,
                        latency_s=latency_s, image_size=(w, h)) as reader:
@@ -67,7 +69,7 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
             images[i] = np.stack([tick.images[c] for c in CAMERAS])
             state[i] = tick.state
     steps = EpisodeSteps(name, np.array([t.t_ns for t in ticks], np.int64), np.array([t.valid for t in ticks]),
-                         images, state, np.array([t.newest_stamp_ns for t in ticks], np.int64), warnings)
+                         images, state, np.array([t.newest_stamp_ns for t in ticks], np.int64), warnings, key)
     if cache is not None:
         with atomic_path(cache) as tmp:
             with tmp.open("wb") as f:

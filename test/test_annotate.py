@@ -99,3 +99,24 @@ def test_inputs_are_never_modified(tmp_path, engine, trossen, bags):
     before = {p: p.read_bytes() for p in bags.rglob("*") if p.is_file()}
     annotate([bags], tmp_path / "out", engine, trossen, AnnotateOptions(plots=False, emit_labels=0.9))
     assert {p: p.read_bytes() for p in bags.rglob("*") if p.is_file()} == before
+
+
+def test_features_are_cached_per_encoder_and_reused_by_a_new_head(tmp_path, trossen, bags):
+    import torch
+
+    from arm_ros.model.checkpoint import load_checkpoint, save_checkpoint
+
+    cache = tmp_path / "cache"
+    engine = Engine(resolve_model(None))
+    first, _ = annotate([bags / "episode_0901_drop"], tmp_path / "a", engine, trossen,
+                        AnnotateOptions(plots=False, mcap=False), cache_dir=cache)
+    (feature_file,) = (cache / "features").glob("*.npy")
+    stamp = feature_file.stat().st_mtime_ns
+    model = load_checkpoint(resolve_model(None))
+    with torch.no_grad():  # a "retrained" head: same encoder, different aggregator
+        model.aggregator.completion_head[-1].bias += 3.0
+    save_checkpoint(model, tmp_path / "new_head")
+    second, _ = annotate([bags / "episode_0901_drop"], tmp_path / "b", Engine(tmp_path / "new_head"), trossen,
+                         AnnotateOptions(plots=False, mcap=False), cache_dir=cache)
+    assert list((cache / "features").glob("*.npy")) == [feature_file] and feature_file.stat().st_mtime_ns == stamp
+    assert (second[0].completion > first[0].completion).all()

@@ -154,3 +154,26 @@ def test_state_normalisation_is_applied():
         b = ref(feats, (state - 1.0) / 2.0, task)[1]
     assert torch.allclose(a, b, atol=1e-5)
     assert np.isfinite(a.numpy()).all()
+
+
+def test_clip_encoder_from_an_openclip_checkpoint(tmp_path: Path):
+    """The same weights in OpenCLIP's layout give the same features as the HF directory."""
+    from transformers import CLIPModel
+
+    from arm_ros.model.openclip import to_openclip
+
+    hf_dir = save_random_clip(tmp_path / "hf")
+    oc_dir = tmp_path / "openclip"
+    oc_dir.mkdir()
+    for name in ("vocab.json", "merges.txt"):
+        (oc_dir / name).write_bytes((hf_dir / name).read_bytes())
+    hf = CLIPModel.from_pretrained(hf_dir)
+    torch.save(to_openclip(hf.state_dict()), oc_dir / "open_clip_pytorch_model.bin")
+    via_hf = small_model(encoder="clip", clip_path=str(hf_dir), image_size=(32, 32))
+    via_oc = small_model(encoder="clip", clip_path=str(oc_dir / "open_clip_pytorch_model.bin"), image_size=(32, 32))
+    images = torch.randint(0, 256, (4, 3, 32, 32, 3), dtype=torch.uint8)
+    assert torch.allclose(via_hf.encode_steps(images), via_oc.encode_steps(images), atol=1e-5)
+    assert torch.allclose(via_hf.encoder.task_features, via_oc.encoder.task_features, atol=1e-5)
+    (oc_dir / "merges.txt").unlink()
+    with pytest.raises(ArmError, match="has no tokenizer"):
+        small_model(encoder="clip", clip_path=str(oc_dir / "open_clip_pytorch_model.bin"), image_size=(32, 32))

@@ -11,9 +11,10 @@ import json
 from pathlib import Path
 
 SIZES = {
-    "tiny": {"text": {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2},
-             "vision": {"image_size": 32, "patch_size": 8, "hidden_size": 32, "intermediate_size": 64,
-                        "num_hidden_layers": 2, "num_attention_heads": 2},
+    # heads of 64 dimensions, as in every released CLIP (the OpenCLIP loader relies on it)
+    "tiny": {"text": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 1},
+             "vision": {"image_size": 32, "patch_size": 8, "hidden_size": 64, "intermediate_size": 128,
+                        "num_hidden_layers": 2, "num_attention_heads": 1},
              "projection_dim": 16},
     "vit-b-32": {"text": {}, "vision": {"image_size": 224, "patch_size": 32}, "projection_dim": 512},
 }

@@ -3,7 +3,8 @@
 - `cnn`: a small convolutional encoder trained with the aggregator, for data where no CLIP weights
   exist (the sim, the bundled default); the instruction maps through a learned embedding per task.
 - `clip`: CLIP ViT-B/32, frozen, loaded from a local path (a Hugging Face model directory in the
-  `openai/clip-vit-base-patch32` layout); vision tower for images, text tower for the instruction.
+  `openai/clip-vit-base-patch32` layout, or an OpenCLIP checkpoint file, see `openclip.py`);
+  vision tower for images, text tower for the instruction.
 
 `encode(images)` takes uint8 frames (N, cameras, H, W, 3) at `image_size` and returns one feature
 vector per step (N, feature_dim): the per-camera features concatenated, so each step is encoded
@@ -90,11 +91,18 @@ class ClipEncoder(nn.Module):
 
 
 def load_clip(path: str):
-    """CLIPModel and tokenizer from a local Hugging Face directory; a clear error otherwise."""
+    """CLIPModel and tokenizer from a local Hugging Face directory or an OpenCLIP checkpoint file."""
     if not path:
         raise ArmError("encoder 'clip' needs clip_path: a local CLIP ViT-B/32 directory "
-                       "(openai/clip-vit-base-patch32 layout: config.json, model.safetensors, tokenizer files)")
-    p = Path(path)
+                       "(openai/clip-vit-base-patch32 layout: config.json, model.safetensors, tokenizer files) "
+                       "or an OpenCLIP checkpoint file with vocab.json and merges.txt beside it")
+    p = Path(path).expanduser()
+    if p.is_file():
+        from arm_ros.model.openclip import SUFFIXES, load_openclip
+
+        if p.suffix not in SUFFIXES:
+            raise ArmError(f"{p}: not a checkpoint file (expected one of {', '.join(SUFFIXES)})")
+        return load_openclip(p)
     if not (p / "config.json").is_file():
         raise ArmError(f"{p}: not a Hugging Face CLIP directory (no config.json)")
     from transformers import CLIPModel, CLIPTokenizer
