@@ -1,7 +1,6 @@
 """reward_node over real DDS: offline equals online on the sample bag, and bad or missing inputs."""
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 import time

@@ -11,14 +11,11 @@ its takeover segments into fragment bags.
 """
 from __future__ import annotations
 
-import sys
 from collections import deque
 from dataclasses import fields
 
 import numpy as np
 import pyarrow as pa
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -29,7 +26,7 @@ from arm_ros.errors import ArmError
 from arm_ros.fragments import LOG_COLUMNS
 from arm_ros.monitor import REQUEST, TAKEOVER_END, TAKEOVER_START, Event, InterventionRules, MonitorConfig
 from arm_ros.presets import DEFAULT_PRESET, load_preset
-from arm_ros.ros_env import configure_dds
+from arm_ros.nodes.spin import spin_node
 from arm_ros.tables import write_table
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
 
@@ -156,21 +153,7 @@ class InterventionMonitor(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    configure_dds()
-    rclpy.init(args=args)
-    try:
-        node = InterventionMonitor()
-    except ArmError as exc:
-        print(f"intervention_monitor: cannot start: {exc}", file=sys.stderr)
-        rclpy.shutdown()
-        sys.exit(1)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(InterventionMonitor, "intervention_monitor", args)
 
 
 if __name__ == "__main__":

@@ -8,12 +8,9 @@ and /diagnostics. ~/reset (std_srvs/Trigger) or the episode-start topic starts a
 """
 from __future__ import annotations
 
-import sys
 from collections import deque
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
@@ -23,11 +20,10 @@ from std_srvs.srv import Trigger
 
 from arm_ros.engine import Engine
 from arm_ros.episode import NS, Record
-from arm_ros.errors import ArmError
 from arm_ros.models import resolve_model
 from arm_ros.presets import CAMERAS, DEFAULT_PRESET, load_preset
 from arm_ros.progress import RunningProgress
-from arm_ros.ros_env import configure_dds
+from arm_ros.nodes.spin import spin_node
 from arm_ros.bagio.sampler import TickSampler
 from arm_ros_msgs.msg import ArmReward
 
@@ -197,21 +193,7 @@ class RewardNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    configure_dds()
-    rclpy.init(args=args)
-    try:
-        node = RewardNode()
-    except (ArmError, OSError, ValueError) as exc:
-        print(f"reward_node: cannot start: {exc}", file=sys.stderr)
-        rclpy.shutdown()
-        sys.exit(1)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(RewardNode, "reward_node", args)
 
 
 if __name__ == "__main__":
