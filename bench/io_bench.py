@@ -32,7 +32,7 @@ def ensure_bag(duration_min_s: float) -> Path:
     if not bag.exists():
         print(f"recording {spec.name} (once) ...", file=sys.stderr)
         summary = record_episode(spec, CACHE)
-        assert summary["duration_s"] >= duration_min_s, summary["duration_s"]
+        assert summary["sim"]["duration_s"] >= duration_min_s, summary["sim"]["duration_s"]
     return bag
 
 

@@ -74,3 +74,15 @@ def test_cli_inspect_on_the_sample_bags(capsys):
     assert main(["inspect", str(bags)]) == 1  # default preset agilex: topics missing, said per bag
     err = capsys.readouterr().err
     assert "camera 'high' needs /camera_f/color/image_raw" in err
+
+
+def test_camera_rate_that_does_not_divide_the_control_rate(tmp_path):
+    """30 Hz cameras on the 50 Hz sim: frames at the first control step after each 1/30 s."""
+    from rosbags.rosbag2 import Reader
+
+    s = record_episode(EpisodeSpec(name="cam30", seed=4, variant="miss", slowdown=0.5, width=32, height=24,
+                                   camera_hz=30), tmp_path)
+    with Reader(tmp_path / "cam30") as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    expected = int(s["sim"]["duration_s"] * 30) + 1
+    assert all(abs(n - expected) <= 1 for t, n in counts.items() if "cam_" in t), counts

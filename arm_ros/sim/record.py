@@ -97,7 +97,7 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     commands = {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}
     duration = max(t.end_t for t in timelines.values())
     n_steps = int(round(duration / dt))
-    camera_every = max(1, int(round(1 / (spec.camera_hz * dt))))
+    next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
 
     flags, cube, grip = [], [], []
     bag_path = out_dir / spec.name
@@ -116,7 +116,8 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
                 a = slice(0, 7) if arm == 0 else slice(7, 14)
                 fingers = qpos[ARM_QPOS[arm].stop:ARM_QPOS[arm].stop + 2]
                 writer.write(src.topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES, [*obs_qpos[a], *fingers]))
-            if step % camera_every == 0:
+            if step * dt >= next_frame_s - 1e-9:
+                next_frame_s += 1 / spec.camera_hz
                 for cam, cam_name in CAMERAS.items():
                     rgb = physics.render(spec.height, spec.width, camera_id=cam_name)
                     base = preset.cameras[cam]
