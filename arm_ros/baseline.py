@@ -90,7 +90,7 @@ def train_stage(train_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         log(f"stage epoch {epoch + 1}  loss {np.mean(losses):.4f}  seconds {time.perf_counter() - t0:.1f}")
     save_checkpoint(model, out, {"kind": "stage_baseline", "train_episodes": [str(e.bag) for e in train_eps]})
     return model

@@ -48,6 +48,10 @@ class Engine:
         # torch.compile specialises on shapes: batches are padded to ENCODE_BATCH so it compiles for
         # that shape and for single steps only
         self.compiled = compile
+        if compile:
+            import torch._inductor.config as inductor
+
+            inductor.freezing = True  # constant weights: lets inductor pre-pack them for oneDNN (inference only)
         self._encode = torch.compile(self.model.encode_steps, dynamic=False) if compile else self.model.encode_steps
 
     def _encoder_id(self, precision: str) -> str:

@@ -67,10 +67,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bags = bag_set(args.bags)
-    print(f"{len(bags)} bags of 64 s, 3 cameras 640x480 JPEG at 30 Hz + 50 Hz joints; {args.threads} torch threads")
+    print(f"{len(bags)} bags of 65 s, 3 cameras 640x480 JPEG at 30 Hz + 50 Hz joints; {args.threads} torch threads")
     print(f"{'encoder':8} {'mode':7} {'steps':>6} {'samples/s':>10} {'decode':>8} {'encode':>8} {'aggregate':>10}")
     for name, ckpt, precision in (("cnn", resolve_model(None), "fp32"), ("clip", clip_checkpoint(), "bf16")):
         engine = Engine(ckpt, precision=precision)
+        run(engine, bags[:1], "mimo")  # warm-up: one-time allocations and type registration
         for mode in ("mimo", "causal"):
             r = run(engine, bags, mode)
             share = {k: 100 * r[k] / r["total"] for k in ("decode", "encode", "aggregate")}

@@ -49,6 +49,7 @@ def ensure_sqlite3(bag: Path) -> Path:
 
 def run_ticks(bag: Path) -> tuple[float, int, int]:
     preset = load_preset("trossen_aloha")
+    typestore()  # built once per process; not part of either method's time
     start = time.perf_counter()
     with EpisodeReader(bag, preset) as reader:
         ticks = list(reader.ticks())

@@ -55,10 +55,13 @@ def run(encoder: str, duration_s: float, threads: int) -> dict:
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     listener = rclpy.create_node(f"online_bench_listener_{encoder}")
     latencies: list[float] = []
+    stamps: list[int] = []
 
     def on_reward(msg: ArmReward) -> None:
         now = time.time_ns()
-        latencies.append((now - (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)) / 1e9)
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        latencies.append((now - stamp) / 1e9)
+        stamps.append(stamp)
 
     listener.create_subscription(ArmReward, "/reward_node/reward", on_reward, 10)
     deadline = time.monotonic() + 120
@@ -69,6 +72,7 @@ def run(encoder: str, duration_s: float, threads: int) -> dict:
         rclpy.spin_once(listener, timeout_sec=0.1)
     start, rss = time.monotonic(), []
     latencies.clear()
+    stamps.clear()
     while time.monotonic() - start < duration_s:
         rclpy.spin_once(listener, timeout_sec=0.1)
         rss.append(rss_mb(node_proc.pid))
@@ -78,8 +82,9 @@ def run(encoder: str, duration_s: float, threads: int) -> dict:
     node_proc.wait(timeout=30)
     listener.destroy_node()
     lat = np.array(latencies) * 1e3
-    expected = int(elapsed)  # 1 Hz
-    return {"encoder": encoder, "ticks": len(lat), "missed": max(0, expected - len(lat)),
+    gaps = np.diff(np.array(stamps)) / 1e9  # ~1 s apart at 1 Hz; a missed tick leaves a ~2 s gap
+    missed = int(np.sum(np.maximum(0, np.round(gaps) - 1)))
+    return {"encoder": encoder, "ticks": len(lat), "missed": missed,
             "p50": np.percentile(lat, 50), "p95": np.percentile(lat, 95), "p99": np.percentile(lat, 99),
             "rss": float(np.nanmax(rss)), "seconds": elapsed}
 

@@ -35,7 +35,8 @@ def bags(tmp_path_factory, trossen):
 def test_outputs_and_schemas(tmp_path, engine, trossen, bags):
     out = tmp_path / "out"
     annotations, failures = annotate([bags], out, engine, trossen, AnnotateOptions(emit_labels=0.9))
-    assert not failures and [a.episode for a in annotations] == ["episode_0900_regrasp", "episode_0901_drop"]
+    assert not failures
+    assert [a.episode for a in annotations] == ["episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall"]
     progress = pq.read_table(out / "progress.parquet")
     assert progress.schema.equals(PROGRESS_SCHEMA)
     assert progress.num_rows == sum(len(a.tick_ns) for a in annotations)
@@ -52,7 +53,7 @@ def test_outputs_and_schemas(tmp_path, engine, trossen, bags):
     sarm = pq.read_table(out / "sarm_progress.parquet")
     assert sarm.schema.equals(SARM_SCHEMA)
     assert sarm.column("index").to_pylist() == list(range(weights.num_rows))
-    for name in ("episode_0900_regrasp", "episode_0901_drop"):
+    for name in ("episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall"):
         assert (out / f"{name}.png").stat().st_size > 10_000
         with Reader(out / f"{name}.mcap") as r:
             msgs = [typestore().deserialize_cdr(raw, c.msgtype) for c, _, raw in r.messages()]
@@ -79,8 +80,8 @@ def test_resume_reuses_finished_bags(tmp_path, engine, trossen, bags):
     seen = []
     annotate([bags / "episode_0901_drop"], out, engine, trossen, AnnotateOptions(plots=False))
     annotate([bags], out, engine, trossen, AnnotateOptions(plots=False), on_episode=lambda a: seen.append(a.episode))
-    assert seen == ["episode_0900_regrasp"]  # the drop episode came from the interrupted run's part
-    assert len(list((out / ".parts").glob("*.npz"))) == 2
+    assert seen == ["episode_0900_regrasp", "episode_0902_stall"]  # the drop came from the first run's part
+    assert len(list((out / ".parts").glob("*.npz"))) == 3
 
 
 def test_mimo_and_causal_agree_on_completion(tmp_path, engine, trossen, bags):

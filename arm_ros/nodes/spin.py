@@ -1,16 +1,22 @@
 """main() of the long-running nodes: DDS profile -> init -> construct -> spin -> destroy -> shutdown.
 
 A node that cannot start (a model that does not load, a bad parameter) says so in one line on
-stderr and exits with status 1, instead of a traceback.
+stderr and exits with status 1, instead of a traceback. SIGINT and SIGTERM stop the spin loop
+cleanly: the loop waits at most 0.1 s at a time so Python's signal handlers always get to run,
+and the DDS participant is torn down properly (a killed participant can leave shared-memory
+segments behind that disturb the next ones on the host).
 """
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from arm_ros.errors import ArmError
 from arm_ros.ros_env import configure_dds
@@ -18,17 +24,22 @@ from arm_ros.ros_env import configure_dds
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None) -> None:
     configure_dds()
-    rclpy.init(args=args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = make()
     except (ArmError, OSError, ValueError) as exc:
         print(f"{name}: cannot start: {exc}", file=sys.stderr)
         rclpy.shutdown()
         sys.exit(1)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     finally:
+        executor.remove_node(node)
         node.destroy_node()
         rclpy.try_shutdown()
