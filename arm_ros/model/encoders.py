@@ -106,7 +106,9 @@ def load_clip(path: str):
     if not (p / "config.json").is_file():
         raise ArmError(f"{p}: not a Hugging Face CLIP directory (no config.json)")
     from transformers import CLIPModel, CLIPTokenizer
+    from transformers.utils import logging as hf_logging
 
+    hf_logging.disable_progress_bar()  # no per-tensor loading bar in node logs
     try:
         model = CLIPModel.from_pretrained(p, local_files_only=True)
         tokenizer = CLIPTokenizer.from_pretrained(p, local_files_only=True)
