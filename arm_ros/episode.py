@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from arm_ros.errors import StateError
-from arm_ros.presets import CAMERAS, STATE_DIM, Preset, StateSource
+from arm_ros.presets import STATE_DIM, StateSource
 
 NS = 1_000_000_000
 STAMP_SOURCES = ("header", "receive")
@@ -126,11 +126,6 @@ class Tick:
     @property
     def newest_stamp_ns(self) -> int:
         return max(self.stamps_ns.values()) if self.stamps_ns else self.t_ns
-
-
-def stream_names(preset: Preset) -> list[str]:
-    """Stream keys in a fixed order: the cameras, then one per state topic."""
-    return list(CAMERAS) + [s.topic for s in preset.state]
 
 
 def seconds(t_ns: int) -> str:

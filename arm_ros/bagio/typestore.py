@@ -35,7 +35,3 @@ def stamp(t_ns: int) -> object:
 
 def header(t_ns: int, frame_id: str = "") -> object:
     return typestore().types["std_msgs/msg/Header"](stamp=stamp(t_ns), frame_id=frame_id)
-
-
-def stamp_to_ns(time_msg: object) -> int:
-    return int(time_msg.sec) * 1_000_000_000 + int(time_msg.nanosec)
