@@ -25,7 +25,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from arm_ros import awbc
-from arm_ros.bagio import BagWriter, EpisodeReader, find_bags
+from arm_ros.bagio import BagWriter, find_bags
 from arm_ros.bagio.typestore import ARM_REWARD, header, stamp, typestore
 from arm_ros.engine import Engine
 from arm_ros.episode import DEFAULT_LATENCY_S, NS
@@ -192,22 +192,20 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
         for bag, name, part in todo[k:k + (opts.batch_bags if opts.mode == "mimo" else 1)]:
             try:
                 steps = read_steps(bag, preset, engine.cfg.image_size, cache_dir=cache_dir, **sampling)
-                with EpisodeReader(bag, preset, **sampling) as reader:
-                    frame_ns = reader.stream_stamps_ns(preset.state[0].topic)
                 if not steps.valid.any():
                     raise ArmError(f"{bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-                group.append((bag, name, part, steps, frame_ns, engine.encode_cached(steps.images, steps.key, cache_dir)))
+                group.append((bag, name, part, steps, engine.encode_cached(steps.images, steps.key, cache_dir)))
             except ArmError as exc:
                 failures[str(bag)] = str(exc)
                 log.error("%s", exc)
                 bar.update(1)
         if opts.mode == "mimo":
-            results = mimo_predictions(engine, [(g[5], g[3]) for g in group], opts)
+            results = mimo_predictions(engine, [(g[4], g[3]) for g in group], opts)
         else:
-            results = [causal_predictions(engine, g[5], g[3], opts) for g in group]
-        for (bag, name, part, steps, frame_ns, _), (probs, comp, progress, wstart) in zip(group, results):
+            results = [causal_predictions(engine, g[4], g[3], opts) for g in group]
+        for (bag, name, part, steps, _), (probs, comp, progress, wstart) in zip(group, results):
             ann = EpisodeAnnotation(name, steps.tick_ns, steps.valid, probs, comp, progress, wstart,
-                                    steps.newest_ns, frame_ns, steps.warnings)
+                                    steps.newest_ns, steps.frame_ns, steps.warnings)
             ann.save(part)
             done[name] = ann
             bar.update(1)

@@ -27,6 +27,7 @@ class EpisodeSteps:
     images: np.ndarray  # (N, cameras, H, W, 3) uint8; zeros where invalid
     state: np.ndarray  # (N, 14) float32; zeros where invalid
     newest_ns: np.ndarray  # (N,) int64, newest input stamp of each tick
+    frame_ns: np.ndarray  # control frames: the times of every message of the first state topic
     warnings: list[str]
     key: str = ""  # identifies the bag contents and sampling settings (cache key)
 
@@ -46,7 +47,7 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
                cache_dir: str | Path | None = None) -> EpisodeSteps:
     bag = Path(bag)
     params = {"image_size": list(image_size), "rate_hz": rate_hz, "max_age_s": max_age_s,
-              "stamp_source": stamp_source, "latency_s": latency_s, "v": 1}
+              "stamp_source": stamp_source, "latency_s": latency_s, "v": 2}
     key = _cache_key(bag, preset, params)
     cache = None
     if cache_dir is not None:
@@ -54,11 +55,12 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
         if cache.is_file():
             with np.load(cache, allow_pickle=False) as z:
                 return EpisodeSteps(str(z["name"]), z["tick_ns"], z["valid"], z["images"], z["state"],
-                                    z["newest_ns"], list(z["warnings"]), key)
+                                    z["newest_ns"], z["frame_ns"], list(z["warnings"]), key)
     w, h = image_size
     with EpisodeReader(bag, preset, rate_hz=rate_hz, max_age_s=max_age_s, stamp_source=stamp_source,
                        latency_s=latency_s, image_size=(w, h)) as reader:
         ticks = list(reader.ticks())
+        frame_ns = reader.stream_stamps_ns(preset.state[0].topic)
         warnings = list(reader.warnings)
         name = reader.name
     n = len(ticks)
@@ -69,10 +71,12 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], *, 
             images[i] = np.stack([tick.images[c] for c in CAMERAS])
             state[i] = tick.state
     steps = EpisodeSteps(name, np.array([t.t_ns for t in ticks], np.int64), np.array([t.valid for t in ticks]),
-                         images, state, np.array([t.newest_stamp_ns for t in ticks], np.int64), warnings, key)
+                         images, state, np.array([t.newest_stamp_ns for t in ticks], np.int64), frame_ns,
+                         warnings, key)
     if cache is not None:
         with atomic_path(cache) as tmp:
             with tmp.open("wb") as f:
                 np.savez(f, name=steps.name, tick_ns=steps.tick_ns, valid=steps.valid, images=steps.images,
-                         state=steps.state, newest_ns=steps.newest_ns, warnings=np.array(warnings, dtype=str))
+                         state=steps.state, newest_ns=steps.newest_ns, frame_ns=steps.frame_ns,
+                         warnings=np.array(warnings, dtype=str))
     return steps
