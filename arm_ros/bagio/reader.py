@@ -33,10 +33,6 @@ from arm_ros.bagio.sampler import TickSampler
 
 log = logging.getLogger("arm_ros.bag")
 
-# What a damaged bag raises while being read: rosbags' own errors plus the storages' low-level ones.
-_READ_ERRORS = (Exception,)
-
-
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
     """Expand PATHs into bags: rosbag2 directories, .mcap files, and folders holding either."""
     found: list[Path] = []
@@ -215,9 +211,9 @@ class EpisodeReader:
         for index, t_ns in enumerate(times):
             try:
                 records = self._records(t_ns - self.max_age_ns, t_ns + self.latency_ns + 1)
-            except _READ_ERRORS as exc:
-                if isinstance(exc, ArmError):
-                    raise
+            except ArmError:
+                raise
+            except Exception as exc:  # a damaged bag raises rosbags' errors and the storages' low-level ones
                 self._warn(("bag", "tail"), f"{self.path}: unreadable after {seconds(t_ns)} ({exc}); "
                            f"using the {index} readable ticks")
                 return

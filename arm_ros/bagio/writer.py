@@ -48,10 +48,7 @@ class BagWriter:
 
     def write(self, topic: str, t_ns: int, msg: object) -> None:
         """Serialise `msg` (a rosbags message object) and write it at log time t_ns."""
-        msgtype = msg.__msgtype__
-        if topic not in self._connections:
-            self.add_topic(topic, msgtype)
-        self._writer.write(self._connections[topic], t_ns, self._store.serialize_cdr(msg, msgtype))
+        self.write_raw(topic, msg.__msgtype__, t_ns, self._store.serialize_cdr(msg, msg.__msgtype__))
 
     def write_raw(self, topic: str, msgtype: str, t_ns: int, raw: bytes) -> None:
         """Write an already serialised message (copying between bags without decoding)."""
