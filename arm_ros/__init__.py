@@ -1,7 +1,15 @@
 """arm_ros: ARM (Advantage Reward Modeling) for bimanual ALOHA robots on ROS 2 Jazzy.
 
-The modules directly under this package are the ROS-free core (presets, 1 Hz sampling, bag I/O,
-tables, the sim); `arm_ros.nodes` holds the thin rclpy adapters on top.
+The data path, room by room (docs/architecture.md draws it):
+    core/      time, the causal 1 Hz sampling rule, presets, labels, progress, AW-BC, intervention rules
+    io/        bags in and out, image decode, tables, plots, takeover fragments
+    model/     the ARM network and its checkpoints
+    pipeline/  engine (MIMO and causal windows), caches, annotate, evaluate, replay
+    training/  labelled episodes, training loop, stage baseline
+    nodes/     the rclpy adapters (the only place, with cli/, that imports ROS)
+    cli/       the `arm` command
+    sim/       the ALOHA MuJoCo sim recorder
+    testing/   fixtures for tests and benchmarks
 """
 
 __version__ = "0.1.0"

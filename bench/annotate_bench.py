@@ -21,11 +21,15 @@ sys.path.insert(0, str(Path(__file__).parent))
 from io_bench import CACHE, ensure_bag  # noqa: E402
 from model_bench import clip_checkpoint  # noqa: E402
 
-from arm_ros.annotate import AnnotateOptions, causal_predictions, mimo_predictions  # noqa: E402
-from arm_ros.engine import Engine  # noqa: E402
-from arm_ros.models import resolve_model  # noqa: E402
-from arm_ros.presets import load_preset  # noqa: E402
-from arm_ros.steps import read_steps  # noqa: E402
+from arm_ros.core.presets import load_preset  # noqa: E402
+from arm_ros.core.resources import resolve_model  # noqa: E402
+from arm_ros.pipeline.annotate import (  # noqa: E402
+    AnnotateOptions,
+    causal_predictions,
+    mimo_predictions,
+)
+from arm_ros.pipeline.cache import read_steps  # noqa: E402
+from arm_ros.pipeline.engine import Engine  # noqa: E402
 
 
 def bag_set(n: int) -> list[Path]:

@@ -16,10 +16,10 @@ from pathlib import Path
 
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-from arm_ros.bagio import EpisodeReader
-from arm_ros.bagio.images import decode_image
-from arm_ros.bagio.typestore import COMPRESSED_IMAGE, IMAGE, typestore
-from arm_ros.presets import load_preset
+from arm_ros.core.presets import load_preset
+from arm_ros.io import EpisodeReader
+from arm_ros.io.images import decode_image
+from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, typestore
 from arm_ros.sim.record import EpisodeSpec, record_episode
 
 CACHE = Path(__file__).parent / ".cache"

@@ -23,14 +23,14 @@ from rosbags.rosbag2 import Reader
 sys.path.insert(0, str(Path(__file__).parent))
 from io_bench import CACHE, ensure_bag  # noqa: E402
 
-from arm_ros.bagio.images import decode_image  # noqa: E402
-from arm_ros.bagio.typestore import COMPRESSED_IMAGE, typestore  # noqa: E402
-from arm_ros.engine import Engine  # noqa: E402
+from arm_ros.core.resources import resolve_model  # noqa: E402
+from arm_ros.io.images import decode_image  # noqa: E402
+from arm_ros.io.typestore import COMPRESSED_IMAGE, typestore  # noqa: E402
 from arm_ros.model.checkpoint import save_checkpoint  # noqa: E402
-from arm_ros.model.clip_random import save_random_clip  # noqa: E402
 from arm_ros.model.config import ModelConfig  # noqa: E402
 from arm_ros.model.network import ArmModel  # noqa: E402
-from arm_ros.models import resolve_model  # noqa: E402
+from arm_ros.pipeline.engine import Engine  # noqa: E402
+from arm_ros.testing.clip_random import save_random_clip  # noqa: E402
 
 PAPER_A100 = 13.9
 

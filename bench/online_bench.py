@@ -21,13 +21,13 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 90))
 sys.path.insert(0, str(Path(__file__).parent))
 
-from arm_ros.ros_env import configure_dds  # noqa: E402
+from arm_ros.nodes.ros_env import configure_dds  # noqa: E402
 
 configure_dds()
 import rclpy  # noqa: E402
-
-from arm_ros.models import resolve_model  # noqa: E402
 from arm_ros_msgs.msg import ArmReward  # noqa: E402
+
+from arm_ros.core.resources import resolve_model  # noqa: E402
 
 HERE = Path(__file__).parent
 

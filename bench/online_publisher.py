@@ -9,8 +9,8 @@ import rclpy
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 
-from arm_ros.presets import load_preset
-from arm_ros.ros_env import configure_dds
+from arm_ros.core.presets import load_preset
+from arm_ros.nodes.ros_env import configure_dds
 
 
 def main() -> None:

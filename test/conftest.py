@@ -9,8 +9,8 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import pytest  # noqa: E402
 
-from arm_ros.presets import load_preset  # noqa: E402
-from arm_ros.ros_env import configure_dds  # noqa: E402
+from arm_ros.core.presets import load_preset  # noqa: E402
+from arm_ros.nodes.ros_env import configure_dds  # noqa: E402
 
 configure_dds()
 

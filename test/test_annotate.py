@@ -8,13 +8,19 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from arm_ros.annotate import AWBC_SCHEMA, PROGRESS_SCHEMA, SARM_SCHEMA, AnnotateOptions, annotate
-from arm_ros.bagio.reader import Reader
-from arm_ros.bagio.typestore import typestore
 from arm_ros.cli import main
-from arm_ros.engine import Engine
-from arm_ros.labels import load_labels
-from arm_ros.models import resolve_model
+from arm_ros.core.labels import load_labels
+from arm_ros.core.resources import resolve_model
+from arm_ros.io.reader import Reader
+from arm_ros.io.typestore import typestore
+from arm_ros.pipeline.annotate import (
+    AWBC_SCHEMA,
+    PROGRESS_SCHEMA,
+    SARM_SCHEMA,
+    AnnotateOptions,
+    annotate,
+)
+from arm_ros.pipeline.engine import Engine
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from arm_ros import awbc
+from arm_ros.core import awbc
 
 
 def test_frame_progress_interpolates_between_ticks():

@@ -7,11 +7,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from arm_ros.bagio import BagWriter, EpisodeReader, find_bags, image_msg, joint_state_msg
-from arm_ros.bagio.synthetic import SyntheticSpec, frame_level, joint_value, synthetic_frame, write_synthetic
-from arm_ros.episode import NS
-from arm_ros.errors import BagError
-from arm_ros.presets import CAMERAS
+from arm_ros.core.errors import BagError
+from arm_ros.core.presets import CAMERAS
+from arm_ros.core.sampling import Sampling
+from arm_ros.core.time import NS
+from arm_ros.io import BagWriter, EpisodeReader, image_msg, joint_state_msg
+from arm_ros.io.discover import find_bags
+from arm_ros.testing.synthetic import (
+    SyntheticSpec,
+    frame_level,
+    joint_value,
+    synthetic_frame,
+    write_synthetic,
+)
 
 ENCODINGS = ["rgb8", "bgr8", "mono8", "rgba8", "bgra8", "jpeg", "png"]
 
@@ -21,7 +29,7 @@ ENCODINGS = ["rgb8", "bgr8", "mono8", "rgba8", "bgra8", "jpeg", "png"]
 def test_round_trip(tmp_path: Path, trossen, storage: str, encoding: str):
     spec = SyntheticSpec(duration_s=3.0, encoding=encoding, storage=storage)
     bag = write_synthetic(tmp_path / "ep", trossen, spec)
-    with EpisodeReader(bag, trossen, max_age_s=0.5) as reader:
+    with EpisodeReader(bag, trossen, Sampling(max_age_s=0.5)) as reader:
         ticks = list(reader.ticks())
     # frames at 0.0 .. 2.9 s received 2 ms late (within the 50 ms allowance): ticks on the stamps
     assert [round((t.t_ns - spec.start_ns) / NS, 3) for t in ticks] == [0.0, 1.0, 2.0]
@@ -61,10 +69,10 @@ def test_image_size_resizes_at_decode(tmp_path: Path, trossen):
 def test_receive_time_mode(tmp_path: Path, trossen):
     spec = SyntheticSpec(latency_ns=300_000_000)  # 0.3 s transport delay
     bag = write_synthetic(tmp_path / "ep", trossen, spec)
-    with EpisodeReader(bag, trossen, stamp_source="receive", max_age_s=0.5) as reader:
+    with EpisodeReader(bag, trossen, Sampling(stamp_source="receive", max_age_s=0.5)) as reader:
         tick = next(reader.ticks())
     assert all(t == tick.t_ns for t in tick.stamps_ns.values())  # first tick is at the last first-arrival
-    with EpisodeReader(bag, trossen, stamp_source="header", max_age_s=0.2) as reader:
+    with EpisodeReader(bag, trossen, Sampling(stamp_source="header", max_age_s=0.2)) as reader:
         ticks = list(reader.ticks())
     assert not any(t.valid for t in ticks)  # every message is 0.3 s old when it arrives
     assert "stale" in ticks[0].problem
@@ -132,7 +140,7 @@ def test_unknown_encoding_names_topic(tmp_path: Path, trossen):
 def test_out_of_order_and_duplicate_stamps_warn(tmp_path: Path, trossen):
     names = list(trossen.state[0].names)
     bag = write_events(tmp_path / "dup", trossen, lambda k: (names, [0.0] * 7), duplicate=True, reorder=True)
-    with EpisodeReader(bag, trossen, max_age_s=0.9) as reader:
+    with EpisodeReader(bag, trossen, Sampling(max_age_s=0.9)) as reader:
         ticks = list(reader.ticks())
         warnings = "\n".join(reader.warnings)
     assert all(t.valid for t in ticks)
@@ -195,9 +203,9 @@ def test_messages_arriving_after_the_latency_allowance_are_not_used(tmp_path: Pa
     """A frame stamped at the tick but received 80 ms later was not available to a live node."""
     spec = SyntheticSpec(latency_ns=80_000_000)
     bag = write_synthetic(tmp_path / "ep", trossen, spec)
-    with EpisodeReader(bag, trossen, latency_s=0.05) as reader:
+    with EpisodeReader(bag, trossen, Sampling(latency_s=0.05)) as reader:
         tick = list(reader.ticks())[1]
     assert tick.stamps_ns["high"] == tick.t_ns - NS // 10  # the previous frame, already received
-    with EpisodeReader(bag, trossen, latency_s=0.1) as reader:
+    with EpisodeReader(bag, trossen, Sampling(latency_s=0.1)) as reader:
         tick = list(reader.ticks())[1]
     assert tick.stamps_ns["high"] == tick.t_ns

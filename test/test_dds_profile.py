@@ -12,7 +12,7 @@ from pathlib import Path
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
-from arm_ros.resources import fastdds_profile
+from arm_ros.core.resources import fastdds_profile
 
 
 def test_profile_is_used_by_default():

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from arm_ros.engine import Engine
-from arm_ros.model.checkpoint import save_checkpoint
 from test_model import small_model
+
+from arm_ros.model.checkpoint import save_checkpoint
+from arm_ros.pipeline.engine import Engine
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
-from arm_ros.episode import NS, Record, assemble_state, pick_latest, tick_times
-from arm_ros.errors import StateError
-from arm_ros.presets import load_preset
+from arm_ros.core.errors import StateError
+from arm_ros.core.presets import load_preset
+from arm_ros.core.sampling import Record, assemble_state, pick_latest, tick_times
+from arm_ros.core.time import NS
 
 
 def rec(stamp_s, recv_s):

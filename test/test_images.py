@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from arm_ros.bagio.images import RAW_ENCODINGS, decode_image
-from arm_ros.bagio.synthetic import synthetic_frame
-from arm_ros.bagio.writer import compressed_msg, image_msg
-from arm_ros.errors import ImageError
+from arm_ros.core.errors import ImageError
+from arm_ros.io.images import RAW_ENCODINGS, decode_image
+from arm_ros.io.writer import compressed_msg, image_msg
+from arm_ros.testing.synthetic import synthetic_frame
 
 
 @pytest.mark.parametrize("encoding", sorted(RAW_ENCODINGS))

@@ -11,12 +11,12 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import spin_until
 
-from arm_ros.annotate import AnnotateOptions, annotate, reward_messages
 from arm_ros.cli import main
-from arm_ros.engine import Engine
-from arm_ros.labels import labels_path, load_labels
-from arm_ros.models import resolve_model
-from arm_ros.monitor import REQUEST, TAKEOVER_END, TAKEOVER_START
+from arm_ros.core.intervention import REQUEST, TAKEOVER_END, TAKEOVER_START
+from arm_ros.core.labels import labels_path, load_labels
+from arm_ros.core.resources import resolve_model
+from arm_ros.pipeline.annotate import AnnotateOptions, annotate, reward_messages
+from arm_ros.pipeline.engine import Engine
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -60,7 +60,7 @@ class Harness:
         self.clock.publish(msg)
 
     def play(self, messages, flag_at: dict[int, bool] | None = None) -> None:
-        from arm_ros.ros_msgs import to_ros_reward
+        from arm_ros.nodes.ros_msgs import to_ros_reward
 
         for i, m in enumerate(messages):
             t = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from arm_ros.errors import ArmError
+from arm_ros.core.errors import ArmError
 from arm_ros.model.checkpoint import load_checkpoint, save_checkpoint
-from arm_ros.model.clip_random import save_random_clip
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE, arm_loss, focal_loss
 from arm_ros.model.network import ArmModel
+from arm_ros.testing.clip_random import save_random_clip
 
 SMALL = dict(d_model=32, n_layers=2, n_heads=2, cnn_width=8, image_size=(32, 24), dropout=0.0)
 

@@ -4,8 +4,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from arm_ros.cli import main
-from arm_ros.episode import NS
-from arm_ros.monitor import CLEAR, REQUEST, InterventionRules, MonitorConfig
+from arm_ros.core.intervention import CLEAR, REQUEST, InterventionRules, MonitorConfig
+from arm_ros.core.time import NS
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 

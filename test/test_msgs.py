@@ -6,9 +6,9 @@ from pathlib import Path
 
 from conftest import spin_until
 
-from arm_ros.bagio import BagWriter
-from arm_ros.bagio.reader import Reader
-from arm_ros.bagio.typestore import ARM_REWARD, INTERVENTION_EVENT, header, typestore
+from arm_ros.io import BagWriter
+from arm_ros.io.reader import Reader
+from arm_ros.io.typestore import ARM_REWARD, INTERVENTION_EVENT, header, typestore
 
 
 def test_rosbags_and_rosidl_agree_on_type_hashes():

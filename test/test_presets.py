@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from arm_ros.errors import PresetError
-from arm_ros.presets import available_presets, load_preset
+from arm_ros.core.errors import PresetError
+from arm_ros.core.presets import available_presets, load_preset
 
 
 def test_bundled_presets_load():

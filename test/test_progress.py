@@ -4,7 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arm_ros.progress import RunningProgress, accumulate, class_weights, reconstruct
+from arm_ros.core.progress import (
+    RunningProgress,
+    accumulate,
+    class_weights,
+    reconstruct,
+)
 
 P, S, R = [0, 0, 1], [0, 1, 0], [1, 0, 0]
 

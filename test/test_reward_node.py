@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from conftest import spin_until
 
-from arm_ros.annotate import AnnotateOptions, annotate
-from arm_ros.engine import Engine
-from arm_ros.models import resolve_model
+from arm_ros.core.resources import resolve_model
+from arm_ros.core.sampling import Sampling
+from arm_ros.pipeline.annotate import AnnotateOptions, annotate
+from arm_ros.pipeline.engine import Engine
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -55,7 +56,7 @@ def test_offline_equals_online(rclpy_context, tmp_path, trossen):
         listener.destroy_node()
     (offline,), _ = annotate([bag], tmp_path / "out", Engine(resolve_model(None)), trossen,
                              AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",
-                             sampling={"latency_s": 0.25})
+                             sampling=Sampling(latency_s=0.25))
     online = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: m for m in got}
     assert len(online) == int(offline.valid.sum()) == 14, log
     for t in range(len(offline.tick_ns)):

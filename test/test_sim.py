@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from arm_ros.bagio import EpisodeReader
 from arm_ros.cli import main
+from arm_ros.io import EpisodeReader
 from arm_ros.sim.record import EpisodeSpec, record_episode
 from arm_ros.sim.truth import interval_labels
 

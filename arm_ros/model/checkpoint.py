@@ -10,8 +10,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from arm_ros.atomic import atomic_path
-from arm_ros.errors import ArmError
+from arm_ros.core.atomic import atomic_path
+from arm_ros.core.errors import ArmError
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.network import ArmModel
 

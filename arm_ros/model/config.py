@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
-from arm_ros.presets import CAMERAS, STATE_DIM
+from arm_ros.core.presets import CAMERAS, STATE_DIM
 
 
 @dataclass

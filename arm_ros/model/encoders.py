@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from arm_ros.errors import ArmError
+from arm_ros.core.errors import ArmError
 from arm_ros.model.config import ModelConfig
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)

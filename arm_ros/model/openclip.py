@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from arm_ros.errors import ArmError
+from arm_ros.core.errors import ArmError
 
 SUFFIXES = (".pt", ".pth", ".bin", ".safetensors")
 _BLOCK = {"ln_1": "layer_norm1", "ln_2": "layer_norm2", "mlp.c_fc": "mlp.fc1", "mlp.c_proj": "mlp.fc2",

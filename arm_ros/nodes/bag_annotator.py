@@ -12,18 +12,23 @@ from __future__ import annotations
 import sys
 
 import rclpy
+from arm_ros_msgs.msg import ArmReward
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from arm_ros.annotate import AnnotateOptions, EpisodeAnnotation, annotate, reward_messages
-from arm_ros.engine import Engine
-from arm_ros.errors import ArmError
-from arm_ros.models import resolve_model
-from arm_ros.presets import DEFAULT_PRESET, load_preset
-from arm_ros.ros_env import configure_dds
-from arm_ros.ros_msgs import to_ros_reward
-from arm_ros_msgs.msg import ArmReward
+from arm_ros.core.errors import ArmError
+from arm_ros.core.presets import DEFAULT_PRESET, load_preset
+from arm_ros.core.resources import resolve_model
+from arm_ros.nodes.ros_env import configure_dds
+from arm_ros.nodes.ros_msgs import to_ros_reward
+from arm_ros.pipeline.annotate import (
+    AnnotateOptions,
+    EpisodeAnnotation,
+    annotate,
+    reward_messages,
+)
+from arm_ros.pipeline.engine import Engine
 
 
 class BagAnnotator(Node):

@@ -16,19 +16,31 @@ from dataclasses import fields
 
 import numpy as np
 import pyarrow as pa
+from arm_ros_msgs.msg import ArmReward, InterventionEvent
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import (
+    DurabilityPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
-from arm_ros.episode import NS
-from arm_ros.errors import ArmError
-from arm_ros.fragments import LOG_COLUMNS
-from arm_ros.monitor import REQUEST, TAKEOVER_END, TAKEOVER_START, Event, InterventionRules, MonitorConfig
-from arm_ros.presets import DEFAULT_PRESET, load_preset
+from arm_ros.core.errors import ArmError
+from arm_ros.core.intervention import (
+    REQUEST,
+    TAKEOVER_END,
+    TAKEOVER_START,
+    Event,
+    InterventionRules,
+    MonitorConfig,
+)
+from arm_ros.core.presets import DEFAULT_PRESET, load_preset
+from arm_ros.core.time import NS
+from arm_ros.io.fragments import LOG_COLUMNS
+from arm_ros.io.tables import write_table
 from arm_ros.nodes.spin import spin_node
-from arm_ros.tables import write_table
-from arm_ros_msgs.msg import ArmReward, InterventionEvent
 
 LOG_SCHEMA = pa.schema([("episode", pa.string()), ("t_request_ns", pa.int64()), ("reason", pa.string()),
                         ("t_takeover_start_ns", pa.int64()), ("t_takeover_end_ns", pa.int64()),

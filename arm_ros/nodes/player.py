@@ -17,8 +17,8 @@ from rclpy.qos import QoSProfile
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 
-from arm_ros.episode import NS
-from arm_ros.errors import BagError
+from arm_ros.core.errors import BagError
+from arm_ros.core.time import NS
 
 CLOCK_PERIOD_S = 0.01
 
@@ -80,7 +80,7 @@ class BagPlayer(Node):
 
 
 def play(bag: Path, rate: float, clock: bool, topics: list[str] | None, wait_s: float) -> int:
-    from arm_ros.ros_env import configure_dds
+    from arm_ros.nodes.ros_env import configure_dds
 
     configure_dds()
     rclpy.init()

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from arm_ros_msgs.msg import ArmReward
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
@@ -18,14 +19,13 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Empty, Float32, Int8
 from std_srvs.srv import Trigger
 
-from arm_ros.engine import Engine
-from arm_ros.episode import NS, Record
-from arm_ros.models import resolve_model
-from arm_ros.presets import CAMERAS, DEFAULT_PRESET, load_preset
-from arm_ros.progress import RunningProgress
+from arm_ros.core.presets import CAMERAS, DEFAULT_PRESET, load_preset
+from arm_ros.core.progress import RunningProgress
+from arm_ros.core.resources import resolve_model
+from arm_ros.core.sampling import Record, Sampling, TickSampler
+from arm_ros.core.time import NS
 from arm_ros.nodes.spin import spin_node
-from arm_ros.bagio.sampler import TickSampler
-from arm_ros_msgs.msg import ArmReward
+from arm_ros.pipeline.engine import Engine
 
 CHECK_PERIOD_S = 0.01  # how often the node looks whether the next tick is due
 BUFFER_S = 2.0  # messages older than max_age + this are dropped from the buffers
@@ -48,9 +48,10 @@ class RewardNode(Node):
                              precision=p["precision"], task=p["task"] or None, compile=p["compile"])
         self.preset = load_preset(p["preset"])
         cfg = self.engine.cfg
-        self.period_ns = round(NS / (p["rate_hz"] or cfg.rate_hz))
-        self.max_age_ns, self.latency_ns = round(p["max_age"] * NS), round(p["latency"] * NS)
-        self.stamp_source = p["stamp_source"]
+        self.sampling = Sampling(rate_hz=p["rate_hz"] or cfg.rate_hz, max_age_s=p["max_age"],
+                                 stamp_source=p["stamp_source"], latency_s=p["latency"])
+        self.period_ns, self.max_age_ns = self.sampling.period_ns, self.sampling.max_age_ns
+        self.latency_ns, self.stamp_source = self.sampling.latency_ns, self.sampling.stamp_source
         self.keys = list(CAMERAS) + [s.topic for s in self.preset.state]
         self.topics: dict[str, str] = {}
         for cam in CAMERAS:
@@ -66,9 +67,8 @@ class RewardNode(Node):
         self.buffers: dict[str, deque[Record]] = {k: deque() for k in self.keys}
         self.first_ns: dict[str, int] = {}
         self.arrivals: dict[str, deque[int]] = {k: deque() for k in self.keys}
-        self.sampler = TickSampler(self.preset, self.topics, max_age_ns=self.max_age_ns, stamp_source=self.stamp_source,
-                                   latency_ns=self.latency_ns if self.stamp_source == "header" else 0,
-                                   image_size=tuple(cfg.image_size), source=self.get_name(), warn=lambda k, t: None)
+        self.sampler = TickSampler(self.preset, self.topics, self.sampling, image_size=tuple(cfg.image_size),
+                                   source=self.get_name(), warn=lambda k, t: None)
         self.session = self.engine.session()
         self.progress = RunningProgress(cfg.ref_progress_steps, cfg.regress_fraction)
         self.pub_reward = self.create_publisher(ArmReward, "~/reward", 10)

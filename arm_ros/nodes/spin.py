@@ -18,8 +18,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from arm_ros.errors import ArmError
-from arm_ros.ros_env import configure_dds
+from arm_ros.core.errors import ArmError
+from arm_ros.nodes.ros_env import configure_dds
 
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None) -> None:

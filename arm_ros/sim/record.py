@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from arm_ros.atomic import atomic_path
-from arm_ros.episode import NS
-from arm_ros.labels import LABELS_FORMAT
+from arm_ros.core.atomic import atomic_path
+from arm_ros.core.labels import LABELS_FORMAT
+from arm_ros.core.time import NS
 
 JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper",
                "left_finger", "right_finger")
@@ -64,8 +64,8 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     from gym_aloha.utils import sample_box_pose
     from scipy.spatial.transform import Rotation
 
-    from arm_ros.bagio.writer import BagWriter, compressed_msg, image_msg, joint_state_msg
-    from arm_ros.presets import load_preset
+    from arm_ros.core.presets import load_preset
+    from arm_ros.io.writer import BagWriter, compressed_msg, image_msg, joint_state_msg
     from arm_ros.sim import script
     from arm_ros.sim.ik import ARM_QPOS, ArmIK
     from arm_ros.sim.scene import CAMERAS

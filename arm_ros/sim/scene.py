@@ -13,7 +13,6 @@ import tempfile
 from functools import lru_cache
 from pathlib import Path
 
-
 CAMERAS = {"high": "arm_high", "left_wrist": "arm_left_wrist", "right_wrist": "arm_right_wrist"}
 GRIP_SITES = ("arm_left_grip", "arm_right_grip")
 

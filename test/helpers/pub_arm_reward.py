@@ -3,10 +3,10 @@ import sys
 import time
 
 import rclpy
+from arm_ros_msgs.msg import ArmReward
 from builtin_interfaces.msg import Time
 
-from arm_ros.ros_env import configure_dds
-from arm_ros_msgs.msg import ArmReward
+from arm_ros.nodes.ros_env import configure_dds
 
 
 def main() -> None:

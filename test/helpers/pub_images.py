@@ -7,7 +7,7 @@ import rclpy
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
-from arm_ros.ros_env import configure_dds
+from arm_ros.nodes.ros_env import configure_dds
 
 
 def main() -> None:

@@ -1,0 +1,86 @@
+"""`arm inspect`, `arm play` and `arm cut`: looking at bags, replaying them over DDS, cutting fragments."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from arm_ros.cli.common import add_sampling_args, command, sampling_from
+from arm_ros.core.errors import ArmError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    ins = command(sub, "inspect", "show how a bag maps to the preset and its causal 1 Hz ticks", """\
+  arm inspect bags/
+  arm inspect run1.mcap --preset agilex --max-age 0.3
+  arm inspect my_bags/ --preset ./my_robot.yaml --stamp-source receive""")
+    ins.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
+    add_sampling_args(ins, rate_default=1.0)
+    ins.set_defaults(handler=cmd_inspect)
+
+    pl = command(sub, "play", "publish a bag's messages with their original timing (rclpy)", """\
+  arm play bags/episode_0900_regrasp --clock          # with use_sim_time on the nodes
+  arm play run1.mcap --rate 4 --topics /follower_left/joint_states""")
+    pl.add_argument("bag", type=Path, help="a rosbag2 directory or .mcap file")
+    pl.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default: 1.0)")
+    pl.add_argument("--clock", action="store_true", help="publish bag time on /clock")
+    pl.add_argument("--topics", nargs="*", default=None, help="only these topics")
+    pl.add_argument("--wait", type=float, default=5.0, metavar="S",
+                    help="wait up to S seconds for a subscriber before starting (default: 5)")
+    pl.set_defaults(handler=cmd_play)
+
+    cu = command(sub, "cut", "cut the takeover segments of an intervention log out of a bag as fragments", """\
+  arm cut rollout_07 --log interventions_log.parquet --out fragments/
+  arm annotate fragments/ --fragment --out out/fragments""")
+    cu.add_argument("bag", type=Path)
+    cu.add_argument("--log", type=Path, required=True, help="intervention_monitor's log (Parquet)")
+    cu.add_argument("--out", type=Path, required=True)
+    cu.add_argument("--episode", default=None, help="only takeovers logged for this episode name")
+    cu.add_argument("--margin", type=float, default=0.0, metavar="S", help="seconds added before and after")
+    cu.set_defaults(handler=cmd_cut)
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from arm_ros.core.presets import load_preset
+    from arm_ros.core.time import NS
+    from arm_ros.io import EpisodeReader, find_bags
+
+    preset = load_preset(args.preset)
+    bags = find_bags(args.paths)
+    if not bags:
+        raise ArmError(f"no bags found in {' '.join(args.paths)}")
+    failed = 0
+    for bag in bags:
+        try:
+            with EpisodeReader(bag, preset, sampling_from(args, 1.0)) as reader:
+                print(f"{bag}  ({(reader.end_ns - reader.start_ns) / NS:.1f} s, preset {preset.name})")
+                for key, (topic, msgtype, conns) in reader.streams.items():
+                    print(f"  {key:28} {topic}  [{msgtype.split('/')[-1]}, {sum(c.msgcount for c in conns)} msgs]")
+                ticks = list(reader.ticks())
+                valid = [t for t in ticks if t.valid]
+                print(f"  ticks at {args.rate_hz:g} Hz: {len(ticks)} ({len(valid)} valid)")
+                for w in reader.warnings:
+                    print(f"  warning: {w}")
+        except ArmError as exc:
+            failed += 1
+            print(f"{bag}: error: {exc}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from arm_ros.nodes.player import play
+
+    sent = play(args.bag, args.rate, args.clock, args.topics, args.wait)
+    print(f"published {sent} messages from {args.bag}")
+    return 0
+
+
+def cmd_cut(args: argparse.Namespace) -> int:
+    from arm_ros.io.fragments import cut_fragments, takeovers
+
+    segments = takeovers(args.log, args.episode)
+    if not segments:
+        raise ArmError(f"{args.log}: no completed takeover{' for ' + args.episode if args.episode else ''}")
+    for path in cut_fragments(args.bag, segments, args.out, args.margin):
+        print(path)
+    return 0

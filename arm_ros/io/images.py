@@ -1,0 +1,89 @@
+"""The one image decoder: sensor_msgs Image / CompressedImage -> RGB uint8 array.
+
+Works on both rosbags-deserialised messages and rclpy messages (same field names), so the live
+node and the annotator decode identically.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from arm_ros.core.errors import ImageError
+
+# encoding -> (channels, cv2 conversion to RGB or None when already RGB)
+RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
+    "rgb8": (3, None),
+    "bgr8": (3, cv2.COLOR_BGR2RGB),
+    "mono8": (1, cv2.COLOR_GRAY2RGB),
+    "rgba8": (4, cv2.COLOR_RGBA2RGB),
+    "bgra8": (4, cv2.COLOR_BGRA2RGB),
+}
+COMPRESSED_FORMATS = ("jpeg", "png")
+
+
+def decode_raw(msg: object) -> np.ndarray:
+    """Decode a sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) honouring `step` padding."""
+    encoding = str(msg.encoding).lower()
+    if encoding not in RAW_ENCODINGS:
+        raise ImageError(f"unsupported Image encoding {msg.encoding!r} (supported: {', '.join(RAW_ENCODINGS)})")
+    channels, conversion = RAW_ENCODINGS[encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    buf = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    if height == 0 or width == 0 or step < width * channels or buf.size < height * step:
+        raise ImageError(
+            f"Image {width}x{height} {encoding} step {step} does not match its {buf.size} data bytes"
+        )
+    img = buf[: height * step].reshape(height, step)[:, : width * channels].reshape(height, width, channels)
+    if conversion is None:
+        return np.ascontiguousarray(img)
+    return cv2.cvtColor(img, conversion)
+
+
+def decode_compressed(msg: object) -> np.ndarray:
+    """Decode a sensor_msgs/CompressedImage whose format names jpeg or png."""
+    fmt = str(msg.format).lower()
+    if not any(f in fmt for f in COMPRESSED_FORMATS):
+        raise ImageError(f"unsupported CompressedImage format {msg.format!r} (supported: jpeg, png)")
+    buf = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise ImageError(f"CompressedImage ({msg.format}) data of {buf.size} bytes does not decode")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_image(msg: object, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode either image message type to HxWx3 RGB; resize to `size` (width, height) if given."""
+    img = decode_compressed(msg) if hasattr(msg, "format") else decode_raw(msg)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ImageError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ImageError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def to_raw(rgb: np.ndarray, encoding: str) -> tuple[bytes, int]:
+    """RGB array -> (data, step) in one of RAW_ENCODINGS, the inverse of decode_raw."""
+    conversions = {
+        "rgb8": None,
+        "bgr8": cv2.COLOR_RGB2BGR,
+        "mono8": cv2.COLOR_RGB2GRAY,
+        "rgba8": cv2.COLOR_RGB2RGBA,
+        "bgra8": cv2.COLOR_RGB2BGRA,
+    }
+    if encoding not in conversions:
+        raise ImageError(f"unsupported Image encoding {encoding!r}")
+    out = rgb if conversions[encoding] is None else cv2.cvtColor(rgb, conversions[encoding])
+    out = np.ascontiguousarray(out)
+    return out.tobytes(), out.shape[1] * (out.shape[2] if out.ndim == 3 else 1)
