@@ -1,10 +1,31 @@
 """Shared fixtures. DDS isolation: one ROS domain per test session, discovery on localhost only."""
 from __future__ import annotations
 
+import fcntl
 import os
+import tempfile
+
+
+def _claim_domain() -> int:
+    """A ROS domain no other test session on this machine holds: an flock per domain id, kept for the
+    session's life (released by the OS when it ends), so concurrent sessions never hear each other."""
+    lock_dir = os.path.join(tempfile.gettempdir(), "arm_ros_test_domains")
+    os.makedirs(lock_dir, exist_ok=True)
+    for offset in range(90):
+        domain = 10 + (os.getpid() + offset) % 90
+        handle = open(os.path.join(lock_dir, f"{domain}.lock"), "w")  # noqa: SIM115 - held until exit
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            continue
+        _claim_domain.handle = handle
+        return domain
+    raise RuntimeError(f"all ROS domains 10-99 are held by other test sessions ({lock_dir})")
+
 
 # Set before any rclpy import so every node and subprocess of this session shares one private domain.
-os.environ["ROS_DOMAIN_ID"] = str(10 + os.getpid() % 90)
+os.environ["ROS_DOMAIN_ID"] = str(_claim_domain())
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import pytest  # noqa: E402
