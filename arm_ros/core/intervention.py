@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from arm_ros.core.time import NS
 
 REQUEST, CLEAR, TAKEOVER_START, TAKEOVER_END = 0, 1, 2, 3  # InterventionEvent.KIND_*
-KIND_NAMES = {REQUEST: "request", CLEAR: "clear", TAKEOVER_START: "takeover_start", TAKEOVER_END: "takeover_end"}
 
 
 @dataclass

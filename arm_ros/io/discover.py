@@ -12,6 +12,13 @@ def bag_name(path: Path) -> str:
     return path.stem if path.is_file() else path.name
 
 
+def bag_fingerprint(path: Path) -> list:
+    """What identifies a bag's contents for caches: its resolved path and each file's name, size and mtime,
+    so an edited, re-recorded or replaced bag is never served from a stale cache entry."""
+    files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.is_file())
+    return [str(path.resolve()), [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files]]
+
+
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
     """Expand PATHs into bags: rosbag2 directories, .mcap files, and folders holding either."""
     found: list[Path] = []

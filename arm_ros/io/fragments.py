@@ -8,15 +8,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 from rosbags.rosbag2 import Reader
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.time import NS
+from arm_ros.io.discover import bag_name
 from arm_ros.io.writer import BagWriter
 
-LOG_COLUMNS = ("episode", "t_request_ns", "reason", "t_takeover_start_ns", "t_takeover_end_ns",
-               "progress_before", "progress_after")
+# The intervention log, one row per request or takeover: written by the intervention_monitor node, read here.
+LOG_SCHEMA = pa.schema([("episode", pa.string()), ("t_request_ns", pa.int64()), ("reason", pa.string()),
+                        ("t_takeover_start_ns", pa.int64()), ("t_takeover_end_ns", pa.int64()),
+                        ("progress_before", pa.float32()), ("progress_after", pa.float32())])
 
 
 def takeovers(log_path: Path, episode: str | None = None) -> list[tuple[int, int]]:
@@ -34,7 +38,7 @@ def takeovers(log_path: Path, episode: str | None = None) -> list[tuple[int, int
 
 def cut_fragments(bag: Path, segments: list[tuple[int, int]], out_dir: Path, margin_s: float = 0.0) -> list[Path]:
     out = []
-    name = bag.stem if bag.is_file() else bag.name
+    name = bag_name(bag)
     margin = round(margin_s * NS)
     with Reader(bag) as reader:
         for k, (start, end) in enumerate(segments):

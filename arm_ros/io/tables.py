@@ -21,6 +21,3 @@ def write_table(path: str | Path, columns: Mapping[str, Sequence], schema: pa.Sc
         pq.write_table(table, tmp)
     return Path(path)
 
-
-def read_table(path: str | Path) -> pa.Table:
-    return pq.read_table(path)

@@ -15,7 +15,6 @@ from collections import deque
 from dataclasses import fields
 
 import numpy as np
-import pyarrow as pa
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
 from rclpy.node import Node
 from rclpy.qos import (
@@ -38,14 +37,9 @@ from arm_ros.core.intervention import (
 )
 from arm_ros.core.presets import DEFAULT_PRESET, load_preset
 from arm_ros.core.time import NS
-from arm_ros.io.fragments import LOG_COLUMNS
+from arm_ros.io.fragments import LOG_SCHEMA
 from arm_ros.io.tables import write_table
 from arm_ros.nodes.spin import spin_node
-
-LOG_SCHEMA = pa.schema([("episode", pa.string()), ("t_request_ns", pa.int64()), ("reason", pa.string()),
-                        ("t_takeover_start_ns", pa.int64()), ("t_takeover_end_ns", pa.int64()),
-                        ("progress_before", pa.float32()), ("progress_after", pa.float32())])
-assert tuple(LOG_SCHEMA.names) == LOG_COLUMNS
 
 
 def stamp_ns(stamp) -> int:

@@ -32,7 +32,7 @@ from arm_ros.core.progress import RunningProgress, reconstruct
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io import BagWriter
-from arm_ros.io.discover import find_bags
+from arm_ros.io.discover import bag_fingerprint, bag_name, find_bags
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
 from arm_ros.io.typestore import ARM_REWARD, header, stamp, typestore
@@ -154,8 +154,7 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
 
 
 def _part_key(bag: Path, engine: Engine, opts: AnnotateOptions, sampling: Sampling) -> str:
-    files = [bag] if bag.is_file() else sorted(p for p in bag.iterdir() if p.is_file())
-    blob = json.dumps([str(bag.resolve()), [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files],
+    blob = json.dumps([*bag_fingerprint(bag),
                        engine.model_id, opts.mode, opts.progress_mode, opts.completion_threshold, opts.fragment,
                        asdict(sampling)], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
@@ -175,7 +174,7 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     bags = find_bags(paths)
     if not bags:
         raise ArmError(f"no bags found in {' '.join(map(str, paths))}")
-    names = [b.stem if b.is_file() else b.name for b in bags]
+    names = [bag_name(b) for b in bags]
     if len(set(names)) != len(names):
         raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
     failures: dict[str, str] = {}

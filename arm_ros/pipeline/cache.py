@@ -17,6 +17,7 @@ from arm_ros.core.atomic import atomic_path
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.io import EpisodeReader
+from arm_ros.io.discover import bag_fingerprint
 
 
 @dataclass
@@ -36,9 +37,7 @@ class EpisodeSteps:
 
 
 def _cache_key(bag: Path, preset: Preset, params: dict) -> str:
-    files = [bag] if bag.is_file() else sorted(p for p in bag.iterdir() if p.is_file())
-    stat = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files]
-    blob = json.dumps([str(bag.resolve()), stat, asdict(preset), params], sort_keys=True, default=str)
+    blob = json.dumps([*bag_fingerprint(bag), asdict(preset), params], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -17,7 +17,7 @@ from arm_ros.core.errors import ArmError
 from arm_ros.core.intervention import REQUEST, InterventionRules, MonitorConfig
 from arm_ros.core.labels import labels_path, load_labels
 from arm_ros.core.time import NS
-from arm_ros.io.discover import find_bags
+from arm_ros.io.discover import bag_name, find_bags
 from arm_ros.io.tables import write_table
 
 SCHEMA = pa.schema([("episode", pa.string()), ("t_request_ns", pa.int64()), ("reason", pa.string()),
@@ -42,7 +42,7 @@ def replay(paths, annotations: Path, cfg: MonitorConfig) -> list[EpisodeResult]:
         by_episode.setdefault(ep, []).append(i)
     results = []
     for bag in find_bags(paths):
-        name = bag.stem if bag.is_file() else bag.name
+        name = bag_name(bag)
         if name not in by_episode:
             raise ArmError(f"{bag}: episode {name!r} is not in {table}")
         rules = InterventionRules(cfg)
