@@ -8,7 +8,7 @@ BUILD := build
 MSG_PKG := msg_schemas/arm_ros_msgs
 MSG_SRC := $(MSG_PKG)/CMakeLists.txt $(MSG_PKG)/package.xml $(wildcard $(MSG_PKG)/msg/*.msg)
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench clean browser
 
 venv: $(VENV)/.pkg-stamp
 
@@ -36,7 +36,15 @@ $(VENV)/.pkg-stamp: $(VENV)/.msgs-stamp setup.py package.xml
 demo: venv
 	$(VENV)/bin/arm annotate bags/ --preset trossen_aloha --out out/demo
 
-test: venv
+# The browser test (test/test_label_ui.py) drives Debian's chromium + chromium-driver: installed when missing
+# (as root, as in CI; otherwise say how, and the test skips unless CI=true).
+browser:
+	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	    apt-get install -y -qq --no-install-recommends chromium chromium-driver; \
+	  else echo "browser test: run 'sudo apt-get install chromium chromium-driver' to enable it"; fi; fi
+
+test: venv browser
 	$(PY) -m pytest -q test
 
 bench: venv

@@ -9,6 +9,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
+    package_data={f"{PACKAGE}.labeler": ["static/*.html", "static/*.js", "static/*.css"]},  # the labelling page
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -19,6 +20,7 @@ setup(
         (f"share/{PACKAGE}/models/arm_sim_cnn", glob("models/arm_sim_cnn/*")),
     ],
     install_requires=["setuptools"],
+    extras_require={"ray": ["ray==2.61.0"]},  # arm annotate --ray (docs/scaling.md)
     zip_safe=True,
     maintainer="arm_ros developers",
     maintainer_email="arm-ros@example.com",
@@ -29,6 +31,7 @@ setup(
             "arm = arm_ros.cli:main",
             "bag_annotator = arm_ros.nodes.bag_annotator:main",
             "reward_node = arm_ros.nodes.reward_node:main",
+            "reward_lifecycle_node = arm_ros.nodes.reward_lifecycle:main",
             "intervention_monitor = arm_ros.nodes.intervention_monitor:main",
         ],
     },

@@ -1,86 +1,79 @@
 """Annotation throughput: samples/s end to end (one sample = one 1 Hz step with 3 images) on a set
-of 30 Hz, 3-camera 640x480 JPEG bags, for MIMO vs causal mode and the cnn vs clip encoders, with
-the share of time spent in decode (seek + JPEG decode + resize), encode and aggregation.
+of 30 Hz, 3-camera 640x480 JPEG bags, for MIMO vs causal mode and several encoder paths, with the
+share of wall time per stage.
 
-Runs the functions `arm annotate` runs (read_steps, Engine.encode, mimo/causal predictions).
+Runs the functions `arm annotate` runs: pipeline.cache.read_encoded (seek, JPEG decode and resize
+in a decode thread, overlapping Engine.encode chunk by chunk), then the MIMO or causal predictions.
+Decode overlaps encode, so its share is what it adds to the wall time: the read_encoded time less
+the time the same frames take to encode alone (measured in the same run); encode's share is that
+encoder-only time. On a shared machine the absolute figures are noisy; shares and ratios within a
+run are what counts.
 
-    .venv/bin/python bench/annotate_bench.py [--bags 3] [--threads 2]
+    .venv/bin/python bench/annotate_bench.py [--bags 3] [--threads 2] [--device cuda]
 """
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from io_bench import CACHE, ensure_bag  # noqa: E402
-from model_bench import clip_checkpoint  # noqa: E402
+from model_bench import PRESET, Row, bag_set, make_engine, print_machine  # noqa: E402
 
 from arm_ros.core.presets import load_preset  # noqa: E402
-from arm_ros.core.resources import resolve_model  # noqa: E402
-from arm_ros.pipeline.annotate import (  # noqa: E402
-    AnnotateOptions,
-    causal_predictions,
-    mimo_predictions,
-)
-from arm_ros.pipeline.cache import read_steps  # noqa: E402
+from arm_ros.core.sampling import Sampling  # noqa: E402
+from arm_ros.pipeline.annotate import AnnotateOptions, causal_predictions, mimo_predictions  # noqa: E402
+from arm_ros.pipeline.cache import read_encoded  # noqa: E402
 from arm_ros.pipeline.engine import Engine  # noqa: E402
 
 
-def bag_set(n: int) -> list[Path]:
-    """n copies (hard links) of the 30 Hz bench bag under distinct names."""
-    src = ensure_bag(60.0)
-    out = []
-    for i in range(n):
-        dst = CACHE / "annotate_set" / f"episode_{i}"
-        if not dst.exists():
-            dst.mkdir(parents=True)
-            for f in src.iterdir():
-                os.link(f, dst / f.name) if f.is_file() else shutil.copytree(f, dst / f.name)
-        out.append(dst)
-    return out
-
-
 def run(engine: Engine, bags: list[Path], mode: str) -> dict[str, float]:
-    preset = load_preset("trossen_aloha")
+    preset = load_preset(PRESET)
     opts = AnnotateOptions(mode=mode)
     t0 = time.perf_counter()
-    steps = [read_steps(b, preset, tuple(engine.cfg.image_size)) for b in bags]
+    done = [read_encoded(b, preset, engine, Sampling()) for b in bags]
     t1 = time.perf_counter()
-    feats = [engine.encode(s.images) for s in steps]
-    t2 = time.perf_counter()
     if mode == "mimo":
-        mimo_predictions(engine, list(zip(feats, steps)), opts)
+        mimo_predictions(engine, [(feats, steps) for steps, feats in done], opts)
     else:
-        for f, s in zip(feats, steps):
-            causal_predictions(engine, f, s, opts)
+        for steps, feats in done:
+            causal_predictions(engine, feats, steps, opts)
+    t2 = time.perf_counter()
+    images = np.concatenate([steps.images for steps, _ in done])
     t3 = time.perf_counter()
-    n = sum(len(s) for s in steps)
-    return {"n": n, "decode": t1 - t0, "encode": t2 - t1, "aggregate": t3 - t2, "total": t3 - t0}
+    engine.encode(images)  # the same frames, encoder only
+    t_enc = time.perf_counter() - t3
+    total = t2 - t0
+    return {"n": len(images), "total": total, "decode": max(0.0, (t1 - t0) - t_enc) / total,
+            "encode": min(t_enc, t1 - t0) / total, "aggregate": (t2 - t1) / total}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bags", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bags = bag_set(args.bags)
-    print(f"{len(bags)} bags of 65 s, 3 cameras 640x480 JPEG at 30 Hz + 50 Hz joints; {args.threads} torch threads")
-    print(f"{'encoder':8} {'mode':7} {'steps':>6} {'samples/s':>10} {'decode':>8} {'encode':>8} {'aggregate':>10}")
-    for name, ckpt, precision in (("cnn", resolve_model(None), "fp32"), ("clip", clip_checkpoint(), "bf16")):
-        engine = Engine(ckpt, precision=precision)
+    print_machine(args.device)
+    print(f"{len(bags)} bags of 65 s, 3 cameras 640x480 JPEG at 30 Hz + 50 Hz joints; {args.threads} threads")
+    rows = [Row("cnn", "torch", "fp32"), Row("clip", "torch", "bf16")]
+    rows += [Row("clip", "torch", "auto")] if args.device == "cuda" else [Row("clip", "openvino", "auto")]
+    print(f"{'encoder':8} {'backend':9} {'precision':10} {'mode':7} {'steps':>6} {'samples/s':>10} {'decode':>8} "
+          f"{'encode':>8} {'aggregate':>10}")
+    for row in rows:
+        engine = make_engine(row, args.device, bags)
         run(engine, bags[:1], "mimo")  # warm-up: one-time allocations and type registration
         for mode in ("mimo", "causal"):
             r = run(engine, bags, mode)
-            share = {k: 100 * r[k] / r["total"] for k in ("decode", "encode", "aggregate")}
-            print(f"{name:8} {mode:7} {r['n']:6d} {r['n'] / r['total']:10.1f} {share['decode']:7.0f}% "
-                  f"{share['encode']:7.0f}% {share['aggregate']:9.0f}%")
+            print(f"{row.encoder:8} {row.backend:9} {engine.precision:10} {mode:7} {r['n']:6d} "
+                  f"{r['n'] / r['total']:10.1f} {100 * r['decode']:7.0f}% {100 * r['encode']:7.0f}% "
+                  f"{100 * r['aggregate']:9.0f}%")
 
 
 if __name__ == "__main__":

@@ -1,51 +1,85 @@
-"""Model throughput: samples/s (one sample = one 1 Hz step with 3 camera images), end to end.
+"""Model throughput, judged against this machine's own peak (issue 11).
 
-For each encoder and precision: JPEG decode + resize of three 640x480 frames, step encoding
-(batches of 64 steps), and the MIMO aggregator, on this machine's CPU, against the paper's
-auto-labelling rate of 13.9 samples/s on an A100.
-- cnn:  the bundled checkpoint (models/arm_sim_cnn)
-- clip: CLIP ViT-B/32 with random weights (throughput does not depend on the weights) and a
-        paper-size aggregator (d 512, 8 layers), loaded through the same HF-directory code path
+First the machine: the CPU model, the flags that decide `--precision auto` (amx_bf16, amx_int8,
+avx512_bf16, avx512_vnni) and the bf16 and fp32 matmul TFLOP/s measured in this run (torch,
+4096x4096), which give the bf16 roofline of CLIP ViT-B/32: bf16 TFLOP/s / 4.4 GFLOP per image.
+(4.4 G is ViT-B/32's usual figure, which counts multiply-accumulates, while a matmul's TFLOP/s
+counts two operations per multiply-accumulate: the fractions printed are the issue's definition,
+comparable across machines, and understate the true fraction of peak by up to 2x.)
 
-    .venv/bin/python bench/model_bench.py [--steps 128] [--threads 2] [--no-compile]
+Then, per encoder x backend x precision:
+- encoder only: Engine.encode on decoded frames (batches of 64 steps): images/s, samples/s (one
+  sample = one 1 Hz step = 3 camera images) and the fraction of the bf16 roofline;
+- end to end: `arm annotate`'s per-bag path (pipeline.cache.read_encoded: seek, JPEG decode and
+  resize in a decode thread overlapping the encoder) plus the MIMO aggregator, on 3 x 65 s bags
+  (3 cameras 640x480 JPEG at 30 Hz), in samples/s and as a fraction of encoder-only.
+cnn is the bundled checkpoint; clip is ViT-B/32 with random weights (throughput does not depend on
+them) and a paper-size aggregator (d 512, 8 layers). The baseline is the project's torch path
+before the OpenVINO backend (clip bf16 + torch.compile + freezing); the issue's targets are
+checked at the end, from this run's figures. On a shared machine the absolute figures are noisy;
+the ratios within one run are what counts.
+
+    .venv/bin/python bench/model_bench.py [--bags 3] [--threads 2] [--no-compile] [--device cuda]
 """
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from rosbags.rosbag2 import Reader
 
 sys.path.insert(0, str(Path(__file__).parent))
 from io_bench import CACHE, ensure_bag  # noqa: E402
 
+from arm_ros.core.presets import load_preset  # noqa: E402
 from arm_ros.core.resources import resolve_model  # noqa: E402
-from arm_ros.io.images import decode_image  # noqa: E402
-from arm_ros.io.typestore import COMPRESSED_IMAGE, typestore  # noqa: E402
+from arm_ros.core.sampling import Sampling  # noqa: E402
 from arm_ros.model.checkpoint import save_checkpoint  # noqa: E402
 from arm_ros.model.config import ModelConfig  # noqa: E402
 from arm_ros.model.network import ArmModel  # noqa: E402
+from arm_ros.pipeline.backends import FLAGS, calibration_steps, cpu_info  # noqa: E402
+from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, read_steps  # noqa: E402
 from arm_ros.pipeline.engine import Engine  # noqa: E402
 from arm_ros.testing.clip_random import save_random_clip  # noqa: E402
 
-PAPER_A100 = 13.9
+VIT_B32_GFLOP = 4.4  # per 224 px image, as the issue counts it
+PRESET = "trossen_aloha"
 
 
-def jpeg_steps(n_steps: int) -> list[list[object]]:
-    """n_steps x 3 CompressedImage messages (640x480 JPEG) from the io bench bag."""
-    store = typestore()
-    by_topic: dict[str, list[object]] = {}
-    with Reader(ensure_bag(60.0)) as r:
-        conns = [c for c in r.connections if c.msgtype == COMPRESSED_IMAGE]
-        for c, _, raw in r.messages(conns):
-            if len(by_topic.setdefault(c.topic, [])) < n_steps:
-                by_topic[c.topic].append(store.deserialize_cdr(raw, c.msgtype))
-    cams = sorted(by_topic)
-    return [[by_topic[c][i] for c in cams] for i in range(n_steps)]
+@dataclass(frozen=True)
+class Row:
+    encoder: str
+    backend: str
+    precision: str
+    compile: bool = False
+
+    @property
+    def label(self) -> str:
+        return self.precision + (" + compile" if self.compile else "")
+
+    @property
+    def key(self) -> str:
+        return f"{self.encoder}:{self.backend}:{self.precision}" + ("+compile" if self.compile else "")
+
+
+def bag_set(n: int) -> list[Path]:
+    """n copies (hard links) of the 30 Hz bench bag under distinct names."""
+    src = ensure_bag(60.0)
+    out = []
+    for i in range(n):
+        dst = CACHE / "annotate_set" / f"episode_{i}"
+        if not dst.exists():
+            dst.mkdir(parents=True)
+            for f in src.iterdir():
+                os.link(f, dst / f.name) if f.is_file() else shutil.copytree(f, dst / f.name)
+        out.append(dst)
+    return out
 
 
 def clip_checkpoint() -> Path:
@@ -56,41 +90,138 @@ def clip_checkpoint() -> Path:
     return path
 
 
-def run(engine: Engine, steps: list[list[object]]) -> dict[str, float]:
-    size = tuple(engine.cfg.image_size)
+def matmul_tflops(dtype: torch.dtype, device: str, n: int = 4096, reps: int = 3) -> float:
+    """Best of `reps` n x n matmuls, in TFLOP/s (2 n^3 operations each)."""
+    a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
+    best = float("inf")
+    for _ in range(reps + 1):  # the first is a warm-up
+        if device == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        a @ b
+        if device == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e12
+
+
+def print_machine(device: str) -> float:
+    """Print the CPU (or GPU) and its measured peaks; returns the bf16 TFLOP/s."""
+    name, flags = cpu_info()
+    print(f"CPU: {name}, {os.cpu_count()} cores visible, torch threads {torch.get_num_threads()}")
+    print("flags: " + ", ".join(f"{f} {'yes' if f in flags else 'no'}" for f in FLAGS))
+    if device == "cuda":
+        print(f"GPU: {torch.cuda.get_device_name()}")
+    bf16, fp32 = matmul_tflops(torch.bfloat16, device), matmul_tflops(torch.float32, device)
+    print(f"matmul 4096x4096 on {device}, this run: bf16 {bf16:.2f} TFLOP/s, fp32 {fp32:.2f} TFLOP/s -> bf16 roofline "
+          f"of ViT-B/32 ({VIT_B32_GFLOP} GFLOP/image): {bf16 * 1e3 / VIT_B32_GFLOP:.0f} images/s")
+    return bf16
+
+
+def make_engine(row: Row, device: str, bags: list[Path]) -> Engine:
+    ckpt = clip_checkpoint() if row.encoder == "clip" else resolve_model(None)
+    preset = load_preset(PRESET)
+    calibration = (lambda cfg: calibration_steps(bags, preset, tuple(cfg.image_size), Sampling(), None))  # noqa: E731
+    engine = Engine(ckpt, device=device, precision=row.precision, compile=row.compile, encoder_backend=row.backend,
+                    calibration=calibration)
+    for note in engine.backend_notes:
+        print(f"  [{row.encoder} {row.backend} {row.precision}] {note}")
+    return engine
+
+
+def time_encoder(engine: Engine, images: np.ndarray) -> float:
+    """Seconds for Engine.encode over `images`."""
     t0 = time.perf_counter()
-    images = np.stack([np.stack([decode_image(m, size) for m in step]) for step in steps])
-    t1 = time.perf_counter()
-    feats = engine.encode(images)
-    t2 = time.perf_counter()
-    n = len(steps)
-    engine.mimo([(feats, np.zeros((n, 14), np.float32), np.ones(n, bool))])
-    t3 = time.perf_counter()
-    return {"decode": (t1 - t0) / n, "encode": (t2 - t1) / n, "aggregate": (t3 - t2) / n, "total": (t3 - t0) / n}
+    engine.encode(images)
+    return time.perf_counter() - t0
+
+
+def time_end_to_end(engine: Engine, bags: list[Path]) -> float:
+    """Seconds for read_encoded (decode overlapping encode) over the bags, then the MIMO aggregator."""
+    preset = load_preset(PRESET)
+    t0 = time.perf_counter()
+    done = [read_encoded(b, preset, engine, Sampling()) for b in bags]
+    engine.mimo([(feats, steps.state, steps.valid) for steps, feats in done])
+    return time.perf_counter() - t0
+
+
+def decoded(bags: list[Path], size: tuple[int, int]) -> np.ndarray:
+    steps: list[EpisodeSteps] = [read_steps(b, load_preset(PRESET), size) for b in bags]
+    return np.concatenate([s.images for s in steps])
+
+
+def rows_for(device: str, compile_rows: bool) -> list[Row]:
+    if device == "cuda":
+        return [Row("cnn", "torch", "fp32"), Row("clip", "torch", "fp16"), Row("clip", "torch", "bf16")]
+    rows = [Row("cnn", "torch", "fp32"), Row("clip", "torch", "fp32"), Row("clip", "torch", "bf16")]
+    rows += [Row("clip", "torch", "bf16", True)] if compile_rows else []
+    return rows + [Row("clip", "openvino", p) for p in ("fp32", "bf16", "int8", "auto")]
+
+
+def measure(rows: list[Row], device: str, bags: list[Path], bf16_tflops: float, repeats: int) -> dict[Row, dict]:
+    """Per row, the best of `repeats` encoder-only and end-to-end passes (taken in turn, after a warm-up
+    batch): on a shared machine the best pass is the one least disturbed by the others."""
+    images = {}
+    results = {}
+    print(f"{'encoder':7} {'backend':8} {'precision':14} {'images/s':>9} {'samples/s':>10} {'roofline':>9} "
+          f"{'e2e samples/s':>14} {'e2e/encoder':>12}")
+    for row in rows:
+        engine = make_engine(row, device, bags)
+        size = tuple(engine.cfg.image_size)
+        images.setdefault(size, decoded(bags, size))
+        n = len(images[size])
+        engine.encode(images[size][:64])  # warm-up (and torch.compile's compilation)
+        t_enc, t_e2e = (min(ts) for ts in zip(*[(time_encoder(engine, images[size]), time_end_to_end(engine, bags))
+                                                for _ in range(repeats)]))
+        r = {"precision": engine.precision, "images_s": 3 * n / t_enc, "samples_s": n / t_enc, "e2e": n / t_e2e}
+        r["roofline"] = r["images_s"] * VIT_B32_GFLOP / (bf16_tflops * 1e3) if row.encoder == "clip" else None
+        results[row] = r
+        label = row.label if row.precision != "auto" else f"auto -> {engine.precision}"
+        roofline = "-" if r["roofline"] is None else f"{r['roofline']:.2f}"
+        print(f"{row.encoder:7} {row.backend:8} {label:14} {r['images_s']:9.1f} {r['samples_s']:10.1f} "
+              f"{roofline:>9} {r['e2e']:14.1f} {r['e2e'] / r['samples_s']:12.2f}")
+        del engine
+    return results
+
+
+def print_targets(results: dict[Row, dict], bf16_tflops: float) -> None:
+    flags = cpu_info()[1]
+    auto = results.get(Row("clip", "openvino", "auto"))
+    base = results.get(Row("clip", "torch", "bf16", True)) or results.get(Row("clip", "torch", "bf16"))
+    if auto is None or base is None:
+        return
+    e2e_images = 3 * auto["e2e"]
+    print("targets (issue 11), from this run:")
+    speedup = auto["samples_s"] / base["samples_s"]
+    amx = "amx_bf16" in flags
+    print(f"  openvino auto ({auto['precision']}) encoder vs torch bf16 + compile: {speedup:.2f}x (>= 1.8x on a "
+          f"CPU without AMX: {'n/a, this CPU has AMX' if amx else 'met' if speedup >= 1.8 else 'MISSED'})")
+    ratio = auto["e2e"] / auto["samples_s"]
+    print(f"  end to end / encoder only: {ratio:.2f} (>= 0.85: {'met' if ratio >= 0.85 else 'MISSED'})")
+    frac = e2e_images * VIT_B32_GFLOP / (bf16_tflops * 1e3)
+    print(f"  end to end, fraction of the bf16 roofline: {frac:.2f} (>= 0.40 where AMX is present: "
+          f"{('met' if frac >= 0.40 else 'MISSED') if amx else 'n/a, no AMX here'})")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=128)
+    parser.add_argument("--bags", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--repeats", type=int, default=2, help="passes per row; the best is kept (default: 2)")
+    parser.add_argument("--only", nargs="+", default=None, metavar="ENCODER:BACKEND:PRECISION",
+                        help="rows to run, e.g. clip:openvino:auto clip:torch:bf16+compile (default: all)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    steps = jpeg_steps(args.steps)
-    rows = [("cnn", resolve_model(None), "fp32", False), ("cnn", resolve_model(None), "bf16", False),
-            ("clip", clip_checkpoint(), "fp32", False), ("clip", clip_checkpoint(), "bf16", False)]
-    if not args.no_compile:
-        rows.append(("clip", clip_checkpoint(), "bf16", True))
-    print(f"{args.steps} steps x 3 cameras (640x480 JPEG), {args.threads} torch threads; ms per sample")
-    print(f"{'encoder':8} {'precision':14} {'decode':>7} {'encode':>7} {'aggregate':>9} {'samples/s':>10} {'vs A100 13.9':>13}")
-    for name, ckpt, precision, compiled in rows:
-        engine = Engine(ckpt, precision=precision, compile=compiled)
-        if compiled:
-            run(engine, steps[:64])  # compile outside the timing
-        r = run(engine, steps)
-        label = precision + (" + compile" if compiled else "")
-        print(f"{name:8} {label:14} {1e3 * r['decode']:7.1f} {1e3 * r['encode']:7.1f} {1e3 * r['aggregate']:9.2f} "
-              f"{1 / r['total']:10.1f} {1 / r['total'] / PAPER_A100:12.2f}x")
+    bags = bag_set(args.bags)
+    bf16 = print_machine(args.device)
+    rows = rows_for(args.device, not args.no_compile)
+    if args.only:
+        rows = [r for r in rows if r.key in args.only]
+    print(f"{len(bags)} bags x 66 steps x 3 cameras (640x480 JPEG); {args.threads} threads; best of {args.repeats} "
+          f"passes; load average {os.getloadavg()[0]:.1f} at the start")
+    print_targets(measure(rows, args.device, bags, bf16, args.repeats), bf16)
 
 
 if __name__ == "__main__":

@@ -1,31 +1,13 @@
 """Shared fixtures. DDS isolation: one ROS domain per test session, discovery on localhost only."""
 from __future__ import annotations
 
-import fcntl
 import os
-import tempfile
 
+from arm_ros.testing.dds import claim_domain
 
-def _claim_domain() -> int:
-    """A ROS domain no other test session on this machine holds: an flock per domain id, kept for the
-    session's life (released by the OS when it ends), so concurrent sessions never hear each other."""
-    lock_dir = os.path.join(tempfile.gettempdir(), "arm_ros_test_domains")
-    os.makedirs(lock_dir, exist_ok=True)
-    for offset in range(90):
-        domain = 10 + (os.getpid() + offset) % 90
-        handle = open(os.path.join(lock_dir, f"{domain}.lock"), "w")  # noqa: SIM115 - held until exit
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.close()
-            continue
-        _claim_domain.handle = handle
-        return domain
-    raise RuntimeError(f"all ROS domains 10-99 are held by other test sessions ({lock_dir})")
-
-
-# Set before any rclpy import so every node and subprocess of this session shares one private domain.
-os.environ["ROS_DOMAIN_ID"] = str(_claim_domain())
+# Set before any rclpy import so every node and subprocess of this session shares one private domain,
+# held (by lock file) for the session's life: concurrent sessions never hear each other.
+os.environ["ROS_DOMAIN_ID"] = str(claim_domain())
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import pytest  # noqa: E402

@@ -14,13 +14,12 @@ from arm_ros.core.resources import resolve_model
 from arm_ros.io.reader import Reader
 from arm_ros.io.typestore import typestore
 from arm_ros.pipeline.annotate import (
-    AWBC_SCHEMA,
     PROGRESS_SCHEMA,
-    SARM_SCHEMA,
     AnnotateOptions,
     annotate,
 )
 from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.weights import AWBC_SCHEMA, SARM_SCHEMA
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -81,13 +80,23 @@ def test_corrupt_bag_is_reported_and_the_others_complete(tmp_path, engine, tross
     assert "good" in captured.out and (tmp_path / "out" / "progress.parquet").is_file()
 
 
+def interrupt_after(episode: str):
+    """An on_episode callback that stops the run (as Ctrl-C would) once `episode` is done and saved."""
+    def stop(a) -> None:
+        if a.episode == episode:
+            raise KeyboardInterrupt
+    return stop
+
+
 def test_resume_reuses_finished_bags(tmp_path, engine, trossen, bags):
     out = tmp_path / "out"
     seen = []
-    annotate([bags / "episode_0901_drop"], out, engine, trossen, AnnotateOptions(plots=False))
+    with pytest.raises(KeyboardInterrupt):  # bags are done in order, one per batch: regrasp, then drop
+        annotate([bags], out, engine, trossen, AnnotateOptions(plots=False, batch_bags=1),
+                 on_episode=interrupt_after("episode_0901_drop"))
     annotate([bags], out, engine, trossen, AnnotateOptions(plots=False), on_episode=lambda a: seen.append(a.episode))
-    assert seen == ["episode_0900_regrasp", "episode_0902_stall"]  # the drop came from the first run's part
-    assert len(list((out / ".parts").glob("*.npz"))) == 3
+    assert seen == ["episode_0902_stall"]  # regrasp and drop came from the interrupted run's parts
+    assert not (out / ".parts").exists()  # every bag done: nothing left to resume
 
 
 def test_mimo_and_causal_agree_on_completion(tmp_path, engine, trossen, bags):

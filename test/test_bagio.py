@@ -168,7 +168,7 @@ def test_truncated_mcap_yields_the_readable_part(tmp_path: Path, trossen):
     with EpisodeReader(damaged, trossen) as reader:
         ticks = [t for t in reader.ticks() if t.valid]
         assert 2 <= len(ticks) <= 4
-        assert any("damaged" in w and "messages before the damage" in w for w in reader.warnings)
+        assert any("damaged" in w and "the episode is cut to" in w for w in reader.warnings)
     assert data.read_bytes() == before  # the input is never touched
 
 
@@ -179,15 +179,16 @@ def test_sqlite3_bag_without_metadata_is_read(tmp_path: Path, trossen):
     assert find_bags([tmp_path]) == [bag]
     with EpisodeReader(bag, trossen) as reader:
         assert sum(t.valid for t in reader.ticks()) == 3
-        assert "damaged" in reader.warnings[0]
+        assert reader.warnings[0] == f"{bag}: no metadata.yaml (a killed recorder?): reading ep.db3"
 
 
 def test_truncated_sqlite3_is_a_clear_error(tmp_path: Path, trossen):
     bag = write_synthetic(tmp_path / "ep", trossen, SyntheticSpec(storage="sqlite3", width=160, height=120))
     data = bag / "ep.db3"
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
-    with pytest.raises(BagError, match=f"{bag}: cannot open bag: .*malformed"):
+    with pytest.raises(BagError, match=f"{data}: cannot open bag: .*malformed") as info:
         EpisodeReader(bag, trossen)
+    assert str(info.value).count(str(bag)) == 1  # the path is named once
 
 
 def test_writer_is_atomic(tmp_path: Path, trossen):

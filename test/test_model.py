@@ -1,6 +1,7 @@
 """The ARM network: shapes, causality, losses, checkpoints and both encoders."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -177,3 +178,41 @@ def test_clip_encoder_from_an_openclip_checkpoint(tmp_path: Path):
     (oc_dir / "merges.txt").unlink()
     with pytest.raises(ArmError, match="has no tokenizer"):
         small_model(encoder="clip", clip_path=str(oc_dir / "open_clip_pytorch_model.bin"), image_size=(32, 32))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("window", 1, "window must be an integer >= 2 \\(the interval head compares consecutive frames\\)"),
+    ("encoder", "vit", "encoder must be one of cnn, clip"),
+    ("d_model", 31, "d_model \\(31\\) must be divisible by n_heads"),
+    ("cnn_width", 12, "cnn_width must be a multiple of 8"),
+    ("image_size", (4, 4), "image_size must be \\(width, height\\)"),
+    ("dropout", 1.0, "dropout must be in \\[0, 1\\)"),
+    ("anchor_hold", 0, "anchor_hold must be an integer >= 1"),
+    ("regress_fraction", 1.5, "regress_fraction must be in \\[0, 1\\]"),
+    ("state_std", (1.0,) * 13, "state_mean and state_std need 14 values each"),
+])
+def test_model_config_names_the_bad_field(tmp_path: Path, field, value, match):
+    with pytest.raises(ArmError, match=match):
+        ModelConfig(**{field: value})
+    save_checkpoint(small_model(), tmp_path / "ckpt")  # the same check guards a checkpoint's config.json
+    cfg_file = tmp_path / "ckpt" / "config.json"
+    data = json.loads(cfg_file.read_text())
+    data["config"][field] = list(value) if isinstance(value, tuple) else value
+    cfg_file.write_text(json.dumps(data))
+    with pytest.raises(ArmError, match=f"config.json: bad checkpoint config: .*{match}"):
+        load_checkpoint(tmp_path / "ckpt")
+
+
+def test_arm_loss_weights_intervals_and_completions():
+    """Pseudo-labels count less: both loss terms are weighted means over their targets."""
+    torch.manual_seed(0)
+    interval, completion = torch.randn(2, 4, 3), torch.randn(2, 5)
+    y_int, y_comp = torch.tensor([[2, 1, 0, IGNORE], [1, 1, 2, 0]]), torch.zeros(2, 5)
+    w = torch.tensor([[1.0], [0.25]])
+    _, parts = arm_loss(interval, y_int, completion, y_comp, w.expand(2, 5), interval_weight=w.expand(2, 4))
+    per = torch.nn.functional.cross_entropy(interval.reshape(-1, 3), y_int.reshape(-1), ignore_index=IGNORE,
+                                            reduction="none").reshape(2, 4)
+    weights = torch.tensor([[1.0, 1, 1, 0], [0.25, 0.25, 0.25, 0.25]])
+    assert math.isclose(parts["ce"], float((per * weights).sum() / weights.sum()), rel_tol=1e-5)
+    _, unweighted = arm_loss(interval, y_int, completion, y_comp, torch.ones(2, 5))
+    assert not math.isclose(parts["ce"], unweighted["ce"], rel_tol=1e-3)

@@ -45,10 +45,17 @@ def test_arm_reward_bag_round_trip(tmp_path):
 
 def test_two_process_pub_sub_over_dds(rclpy_context):
     from arm_ros_msgs.msg import ArmReward
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    # Both sides keep every message (depth > count) and the writer keeps them for a reader that matches late:
+    # on a busy machine the reader may learn of the writer after the first messages went out, and a
+    # depth-10 queue overflows while the test process waits for a core.
+    EXCHANGE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
     node = rclpy_context.create_node("test_arm_reward_sub")
     received: list[ArmReward] = []
-    node.create_subscription(ArmReward, "/test/reward", received.append, 10)
+    node.create_subscription(ArmReward, "/test/reward", received.append, EXCHANGE_QOS)
     helper = Path(__file__).parent / "helpers" / "pub_arm_reward.py"
     proc = subprocess.Popen([sys.executable, str(helper), "20"])
     try:

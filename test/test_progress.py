@@ -1,4 +1,4 @@
-"""Global progress reconstruction and the MIMO windowing on hand-built cases."""
+"""Global progress reconstruction, the anchor rule and the success rule on hand-built cases."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,8 +7,12 @@ import pytest
 from arm_ros.core.progress import (
     RunningProgress,
     accumulate,
+    anchor_tick,
     class_weights,
+    final_state_success,
+    label_progress,
     reconstruct,
+    reconstruct_predictions,
 )
 
 P, S, R = [0, 0, 1], [0, 1, 0], [1, 0, 0]
@@ -78,13 +82,13 @@ def test_fragment_counts_back_from_the_anchor():
 
 def test_after_completion_only_losses_count():
     p = probs(P, P, P, R)
-    comp = np.array([0, 0, 0.9, 0.2, 0.1])
+    comp = np.array([0, 0, 0.9, 0.8, 0.1])
     out = reconstruct(p, comp, ref_steps=10, regress_fraction=0.5)
     assert out[2] == 1 and out[3] == 1 and out[4] == 0.25  # raw 3 -> 1.5 below the best, scale 2
 
 
 def test_running_progress_snaps_clamps_and_resets():
-    run = RunningProgress(ref_steps=4, regress_fraction=1.0)
+    run = RunningProgress(ref_steps=4, regress_fraction=1.0, hold=1)
     assert run.update(None, 0.0) == 0.0
     assert run.update(np.array(P), 0.0) == 0.25
     assert run.update(np.array(R), 0.0) == 0.0  # everything lost
@@ -93,3 +97,70 @@ def test_running_progress_snaps_clamps_and_resets():
     assert run.update(np.array(P), 0.1) == 1.0  # never above 1
     run.reset()
     assert run.value == 0.0
+
+
+def test_one_completion_spike_does_not_anchor():
+    """A false positive mid-episode (one tick) no longer pins progress at 1 from then on."""
+    p = probs(P, P, S, P, P, P, S, S)
+    spike = np.array([0, 0, 0.9, 0, 0, 0, 0, 0, 0])
+    assert anchor_tick(spike) is None
+    assert np.allclose(reconstruct(p, spike, ref_steps=5), np.clip(accumulate(p, 0.5) / 5, 0, 1))
+    held = np.array([0, 0, 0, 0, 0, 0.8, 0.9, 0.1, 0])
+    assert anchor_tick(held) == 5  # two ticks in a row
+    assert anchor_tick(held, hold=3) is None  # configurable
+    out = reconstruct(p, held, ref_steps=50)
+    assert np.allclose(out[:6], [0, 0.25, 0.5, 0.5, 0.75, 1])  # 4 steps up to the anchor
+
+
+def test_anchor_at_the_first_tick_is_ignored():
+    p = probs(P, P, P, P)
+    early = np.array([0.9, 0.9, 0.2, 0.1, 0.0])
+    assert anchor_tick(early) is None
+    out = reconstruct(p, early, ref_steps=8)
+    assert np.allclose(out, [0, 0.125, 0.25, 0.375, 0.5])  # scaled by the reference, not pinned at 1
+    assert anchor_tick(np.array([0.9, 0.9, 0.1, 0.9, 0.9])) == 3  # a later run still anchors
+
+
+def test_a_run_that_reaches_the_end_anchors_however_short():
+    assert anchor_tick(np.array([0, 0, 0, 0.7])) == 3
+    assert anchor_tick(np.array([0, 0, 0, 0.7]), threshold=0.8) is None  # the configured threshold
+    assert anchor_tick(np.array([0, 0.9, np.nan, 0.9, 0])) is None  # an invalid tick breaks a run
+
+
+def test_success_is_the_final_state_at_the_configured_threshold():
+    assert final_state_success(np.array([0, 0.2, 0.9, 0.95]))
+    assert not final_state_success(np.array([0, 0.9, 0.95, 0.3]))  # completed once, not at the end
+    assert final_state_success(np.array([0, 0.9, 0.7, np.nan]))  # the last valid tick decides
+    assert not final_state_success(np.array([0, 0.9, 0.7, np.nan]), threshold=0.8)
+    assert not final_state_success(np.array([np.nan, np.nan]))
+
+
+def test_reconstruct_predictions_counts_unknown_intervals_as_stagnant():
+    raw = np.array([P, [np.nan] * 3, P, P], dtype=np.float32)
+    comp = np.array([0, 0, np.nan, 0.9, 0.9])
+    out = reconstruct_predictions(raw, comp, ref_steps=10, regress_fraction=0.5)
+    clean = probs(P, S, P, P)
+    assert np.allclose(out, reconstruct(clean, np.nan_to_num(comp), 10))
+    assert np.allclose(out, [0, 0.5, 0.5, 1, 1])  # anchored at tick 3 (2 steps); after it only losses count
+
+
+def test_label_progress_reconstructs_what_the_labels_say():
+    labels = np.array([1, 1, -1, 1, 1, 0, -2])  # -2: unlabelled, counted as stagnant
+    completion = np.array([0, 0, 0, 0, 0, 1, 1, 1])
+    out = label_progress(labels, completion, ref_steps=10, regress_fraction=0.5)
+    # steps: 0 1 2 1 2 3 | anchor at tick 5 (raw 3): 1 - (3 - raw) / 3
+    assert np.allclose(out, [0, 1 / 3, 2 / 3, 1 / 3, 2 / 3, 1, 1, 1])
+
+
+def test_running_progress_needs_a_held_completion():
+    run = RunningProgress(ref_steps=10)
+    assert run.update(None, 0.0) == 0.0
+    assert run.update(np.array(P), 0.9) == 0.1  # one confident tick: not yet
+    assert run.update(np.array(P), 0.2) == pytest.approx(0.2)  # the spike is over
+    assert run.update(np.array(S), 0.9) == pytest.approx(0.2)
+    assert run.update(np.array(S), 0.9) == 1.0  # held for two ticks
+    run.reset()
+    assert run.update(None, 0.9) == 0.0 and run.update(np.array(S), 0.9) == 0.0  # a run from the first tick
+    assert run.update(np.array(S), 0.9) == 0.0  # ... never anchors, however long
+    assert run.update(np.array(S), 0.1) == 0.0
+    assert run.update(np.array(S), 0.9) == 0.0 and run.update(np.array(S), 0.9) == 1.0

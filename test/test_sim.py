@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from arm_ros.cli import main
+from arm_ros.core.labels import labels_from_progress
 from arm_ros.io import EpisodeReader
 from arm_ros.sim.record import EpisodeSpec, record_episode
-from arm_ros.sim.truth import interval_labels
+from arm_ros.sim.scene import model_path
 
 EXPECTED_SUCCESS = {"success": True, "drop": False, "regrasp": True, "stall": True, "miss": False}
 
@@ -30,7 +31,7 @@ def test_variant_outcome_and_labels(episodes, variant):
     assert progress.min() >= 0 and progress.max() <= 1
     labels = np.array(s["labels"])
     assert len(labels) == len(s["tick_ns"]) - 1
-    assert labels.tolist() == interval_labels(np.array(s["progress"])).tolist()
+    assert labels.tolist() == labels_from_progress(np.array(s["progress"])).tolist()
     if variant in ("drop", "regrasp", "miss"):
         assert (labels == -1).any()  # the drop or the empty lift is a regression
     else:
@@ -44,7 +45,7 @@ def test_variant_outcome_and_labels(episodes, variant):
 
 
 def test_bag_reads_back_and_truth_lines_up(episodes, trossen):
-    out, summaries = episodes
+    out, _ = episodes
     truth = json.loads((out / "regrasp.truth.json").read_text())
     with EpisodeReader(out / "regrasp", trossen) as reader:
         ticks = list(reader.ticks())
@@ -86,3 +87,23 @@ def test_camera_rate_that_does_not_divide_the_control_rate(tmp_path):
         counts = {c.topic: c.msgcount for c in r.connections}
     expected = int(s["sim"]["duration_s"] * 30) + 1
     assert all(abs(n - expected) <= 1 for t, n in counts.items() if "cam_" in t), counts
+
+
+def test_moved_rig_moves_every_camera_and_nothing_else(tmp_path, trossen):
+    """The `moved` camera placement changes every camera's view, not the episode: same joints, same truth."""
+    specs = {rig: EpisodeSpec(name=rig, seed=6, variant="miss", slowdown=0.5, width=32, height=24, camera_hz=2,
+                              rig=rig) for rig in ("default", "moved")}
+    truths = {rig: record_episode(spec, tmp_path) for rig, spec in specs.items()}
+    same = ("tick_ns", "labels", "progress", "success")
+    assert [truths["default"][k] for k in same] == [truths["moved"][k] for k in same]
+    ticks = {}
+    for rig in specs:
+        with EpisodeReader(tmp_path / rig, trossen) as reader:
+            ticks[rig] = list(reader.ticks())
+    for a, b in zip(ticks["default"], ticks["moved"]):
+        assert np.array_equal(a.state, b.state)
+    for cam in ("high", "left_wrist", "right_wrist"):
+        diff = np.abs(ticks["default"][2].images[cam].astype(int) - ticks["moved"][2].images[cam].astype(int))
+        assert diff.mean() > 10, cam
+    with pytest.raises(ValueError, match="unknown rig 'tilted'"):
+        model_path("tilted")

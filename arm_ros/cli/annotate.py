@@ -9,6 +9,7 @@ from arm_ros.cli.common import (
     add_runtime_args,
     add_sampling_args,
     command,
+    naming,
     setup_inference,
 )
 
@@ -17,21 +18,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     an = command(sub, "annotate", "progress, AW-BC weights and ArmReward streams for recorded bags", """\
   arm annotate bags/ --preset trossen_aloha --out out/demo
   arm annotate demos/*.mcap --model models/my_arm --out out/demos --horizon 50
+  arm annotate demos/ --rule rabc --horizon 50 --fps 30 --dataset-episodes my_dataset/ --out out/rabc
+  arm annotate fragments/ --fragment --stats-from out/demos --out out/fragments   # on the demos' scale
   arm annotate demos/ --mode causal --out out/causal        # exactly what the live node would publish
-  arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo""")
+  arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo
+  arm annotate /shared/fleet/ --ray auto --out /shared/annotations   # on a Ray cluster (arm_ros[ray])""")
     an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
     an.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
     an.add_argument("--progress-mode", choices=("expected", "argmax"), default="expected")
-    an.add_argument("--fragment", action="store_true", help="bags are DAgger fragments that start mid-task")
-    an.add_argument("--horizon", type=int, default=32, help="AW-BC action horizon in control frames (default: 32)")
+    an.add_argument("--fragment", action="store_true",
+                    help="bags are DAgger fragments that start mid-task, at their .fragment.json's progress_before")
+    an.add_argument("--horizon", type=int, default=32,
+                    help="action horizon in frames; for rabc, the policy's chunk_size in LeRobot (default: 32)")
     an.add_argument("--rule", choices=("awbc", "clamp", "rabc"), default="awbc",
-                    help="weights: paper's AW-BC table, the plain statistical clamp, or SARM's RA-BC (default: awbc)")
-    an.add_argument("--emit-labels", action="store_true", help="also write pseudo-labels (OUT/labels/) for retraining")
-    an.add_argument("--label-confidence", type=float, default=0.9, help="pseudo-label threshold (default: 0.9)")
+                    help="weights: the paper's length-adaptive AW-BC, its statistical clamp alone, or LeRobot's "
+                         "RA-BC exactly (default: awbc)")
+    an.add_argument("--kappa", type=float, default=0.01, help="RA-BC's kappa (LeRobot's rabc_kappa; default: 0.01)")
+    an.add_argument("--fps", type=float, default=None,
+                    help="resample frames at this rate, as the LeRobot dataset has them (frame_index = "
+                         "round((t - t0) * fps)); default: one frame per message of the first state topic")
+    an.add_argument("--dataset-episodes", type=Path, default=None, metavar="FILE",
+                    help="a LeRobot dataset, its meta/episodes parquet (or episodes.jsonl), or a CSV with a length "
+                         "column: refuse unless every episode has as many frames as the annotation")
+    an.add_argument("--stats-from", type=Path, default=None, metavar="DIR",
+                    help="weigh on the statistics (L_mean, mu, sigma) of an earlier annotation's awbc_stats.json")
+    an.add_argument("--emit-labels", action="store_true",
+                    help="also write pseudo-labels to OUT/labels/, for retraining with arm train --labels OUT/labels")
+    an.add_argument("--label-confidence", type=float, default=0.9,
+                    help="pseudo-labels only where the interval's class probability reaches this; null elsewhere "
+                         "(default: 0.9)")
     an.add_argument("--no-plots", action="store_true")
     an.add_argument("--no-mcap", action="store_true")
+    an.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS|auto|local",
+                    help="annotate on Ray: a cluster address, auto (the cluster `ray start` made here), local "
+                         "(start one on this machine); bare --ray does what ray.init() does. The bags and the "
+                         "model must be at paths every node reaches (docs/scaling.md)")
+    an.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                    help="Ray actors, each holding the model (default: one per GPU, else one per --threads CPUs)")
     add_sampling_args(an)
     add_runtime_args(an)
     an.set_defaults(handler=cmd_annotate)
@@ -45,10 +70,12 @@ def cmd_annotate(args: argparse.Namespace) -> int:
 
     engine, preset, sampling = setup_inference(args)
     opts = AnnotateOptions(mode=args.mode, progress_mode=args.progress_mode, horizon=args.horizon, rule=args.rule,
-                           fragment=args.fragment, emit_labels=args.label_confidence if args.emit_labels else None,
+                           kappa=args.kappa, fps=args.fps, stats_from=args.stats_from,
+                           dataset_episodes=args.dataset_episodes, fragment=args.fragment,
+                           emit_labels=args.label_confidence if args.emit_labels else None,
                            plots=not args.no_plots, mcap=not args.no_mcap)
     annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,
-                                     cache_dir=args.cache)
+                                     cache_dir=args.cache, runner=_ray_runner(args))
     if annotations:
         weights = pq.read_table(args.out / "awbc_weights.parquet", columns=["episode", "weight"]).to_pydict()
         by_ep: dict[str, list[float]] = {}
@@ -58,8 +85,21 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         for a in annotations:
             print(f"{a.episode:32} {int(a.valid.sum()):>3}/{len(a.valid):<3} {('yes' if a.success else 'no'):>8} "
                   f"{a.progress[-1]:15.2f} {a.progress.mean():14.2f} {np.mean(by_ep[a.episode]):12.2f}")
+        every = np.asarray(weights["weight"])
+        print(f"weights (--rule {args.rule} --horizon {args.horizon}): {len(every)} frames, mean {every.mean():.3f}, "
+              f"{np.mean(every == 0):.1%} at 0, {np.mean(every == 1):.1%} at 1")
         print(f"{len(annotations)} episodes, {sum(a.success for a in annotations)} predicted successful, "
               f"model {engine.model_id}, outputs in {args.out}/")
     for bag, error in failures.items():
-        print(f"skipped {bag}: {error}", file=sys.stderr)
+        print(f"skipped {naming(bag, error)}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _ray_runner(args: argparse.Namespace):
+    """The Ray runner `--ray` asks for, else None (annotate in this process). Its workers build the
+    driver's engine (checkpoint, precision, backend) on their own device."""
+    if args.ray is None:
+        return None
+    from arm_ros.pipeline.distributed import RayRunner
+
+    return RayRunner(args.ray, threads=args.threads or 1, workers=args.ray_workers)

@@ -1,11 +1,13 @@
-"""`arm inspect`, `arm play` and `arm cut`: looking at bags, replaying them over DDS, cutting fragments."""
+"""`arm inspect`, `arm play`, `arm cut` and `arm reindex`: looking at bags, replaying them over DDS, cutting
+fragments, writing the metadata a recording lacks."""
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
-from arm_ros.cli.common import add_sampling_args, command, sampling_from
+from arm_ros.cli.common import add_sampling_args, command, naming, sampling_from
 from arm_ros.core.errors import ArmError
 
 
@@ -29,9 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="wait up to S seconds for a subscriber before starting (default: 5)")
     pl.set_defaults(handler=cmd_play)
 
-    cu = command(sub, "cut", "cut the takeover segments of an intervention log out of a bag as fragments", """\
+    cu = command(sub, "cut", "cut the takeover segments of an intervention log out of a bag as fragments "
+                 "(each with a .fragment.json sidecar: source, times, progress before and after)", """\
   arm cut rollout_07 --log interventions_log.parquet --out fragments/
-  arm annotate fragments/ --fragment --out out/fragments""")
+  arm annotate fragments/ --fragment --out out/fragments    # progress starts at each progress_before""")
     cu.add_argument("bag", type=Path)
     cu.add_argument("--log", type=Path, required=True, help="intervention_monitor's log (Parquet)")
     cu.add_argument("--out", type=Path, required=True)
@@ -39,16 +42,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     cu.add_argument("--margin", type=float, default=0.0, metavar="S", help="seconds added before and after")
     cu.set_defaults(handler=cmd_cut)
 
+    ri = command(sub, "reindex", "write the metadata.yaml a recording lacks, beside a copy of its files", """\
+  arm reindex rec_killed/ --out rec_fixed/       # split files rec_0.mcap, rec_1.mcap ... without metadata
+  arm reindex compressed/ --out readable/        # .db3.zstd / .mcap.zstd files without metadata
+  arm reindex paused/ --out one/ --files a.mcap b.mcap    # files with a gap between them, as one recording
+  arm annotate readable/ --out out/readable""")
+    ri.add_argument("bag", type=Path, help="the directory that holds the recording's .mcap/.db3(.zstd) files")
+    ri.add_argument("--out", type=Path, required=True, help="a new directory for the copy (the input is not changed)")
+    ri.add_argument("--files", nargs="+", default=None, metavar="FILE",
+                    help="the recording's files in order, when they do not chain in time by themselves")
+    ri.set_defaults(handler=cmd_reindex)
+
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from arm_ros.core.presets import load_preset
     from arm_ros.core.time import NS
     from arm_ros.io import EpisodeReader, find_bags
+    from arm_ros.io.reader import notice_log
 
     preset = load_preset(args.preset)
     bags = find_bags(args.paths)
     if not bags:
         raise ArmError(f"no bags found in {' '.join(args.paths)}")
+    if not args.verbose:  # every warning, notices included, is listed under its bag below
+        notice_log.setLevel(logging.ERROR)
     failed = 0
     for bag in bags:
         try:
@@ -63,7 +80,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
                     print(f"  warning: {w}")
         except ArmError as exc:
             failed += 1
-            print(f"{bag}: error: {exc}", file=sys.stderr)
+            print(f"arm: error: {naming(bag, exc)}", file=sys.stderr)
     return 1 if failed else 0
 
 
@@ -83,4 +100,15 @@ def cmd_cut(args: argparse.Namespace) -> int:
         raise ArmError(f"{args.log}: no completed takeover{' for ' + args.episode if args.episode else ''}")
     for path in cut_fragments(args.bag, segments, args.out, args.margin):
         print(path)
+    return 0
+
+
+def cmd_reindex(args: argparse.Namespace) -> int:
+    from arm_ros.io.reindex import reindex
+
+    done = reindex(args.bag, args.out, args.files)
+    for note in done.damage:
+        print(f"warning: {note}", file=sys.stderr)
+    print(f"{done.path}: {len(done.files)} file{'s' if len(done.files) > 1 else ''} "
+          f"({', '.join(done.files)}), {done.message_count} messages on {done.topics} topics, metadata.yaml written")
     return 0

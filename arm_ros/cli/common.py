@@ -3,12 +3,18 @@ the core's objects (Sampling, Engine, Preset) in one place."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from arm_ros.core.presets import DEFAULT_PRESET, Preset, load_preset
+from arm_ros.core.resources import user_cache_dir
 from arm_ros.core.sampling import Sampling
 
-DEFAULT_CACHE = Path(".cache/arm_steps")
+
+def naming(path: str | Path, error: object) -> str:
+    """An error's text, naming `path` once: prefixed only when the error does not already name it."""
+    text = " ".join(str(error).split())
+    return text if str(path) in text else f"{path}: {text}"
 
 
 def command(sub: argparse._SubParsersAction, name: str, help: str, examples: str) -> argparse.ArgumentParser:
@@ -31,14 +37,20 @@ def add_sampling_args(p: argparse.ArgumentParser, rate_default: float | None = N
 
 
 def add_cache_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-step cache directory")
+    p.add_argument("--cache", type=Path, default=user_cache_dir(),
+                   help="decoded-step and feature cache (default: $XDG_CACHE_HOME/arm_ros or ~/.cache/arm_ros)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
 
 
 def add_runtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="checkpoint (default: the bundled model)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--precision", choices=("fp32", "bf16", "fp16", "int8", "auto"), default="fp32",
+                   help="fp32 (the reference), bf16, fp16 (cuda), int8 (openvino), or auto: the fastest this "
+                        "machine runs exactly enough, logged and recorded in model_id (default: fp32)")
+    p.add_argument("--encoder-backend", choices=("torch", "openvino"), default="torch",
+                   help="run a clip encoder's vision tower on torch or on OpenVINO (CPU; checked against torch "
+                        "fp32 on load, falling back precision by precision; default: torch)")
     p.add_argument("--clip-path", default=None, help="override the checkpoint's CLIP path")
     add_cache_args(p)
 
@@ -56,5 +68,19 @@ def setup_inference(args: argparse.Namespace) -> tuple:
 
     preset: Preset = load_preset(args.preset)
     engine = Engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
-                    clip_path=args.clip_path)
+                    clip_path=args.clip_path, encoder_backend=getattr(args, "encoder_backend", "torch"),
+                    calibration=_calibration(args, preset))
+    for note in engine.backend_notes:  # what auto picked and what the equivalence gate refused
+        print(f"arm: {note}", file=sys.stderr)
     return engine, preset, sampling_from(args, engine.cfg.rate_hz)
+
+
+def _calibration(args: argparse.Namespace, preset: Preset):
+    """int8 calibration frames, read only if needed: the first steps of the bags the command runs on."""
+    from arm_ros.pipeline.backends import calibration_steps
+
+    paths = getattr(args, "paths", None)
+    if not paths:
+        return None
+    return lambda cfg: calibration_steps(paths, preset, tuple(cfg.image_size), sampling_from(args, cfg.rate_hz),
+                                         args.cache)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from arm_ros.cli.common import command
 from arm_ros.core.errors import ArmError
+from arm_ros.sim.scene import RIGS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec = command(sim_sub, "record", "record transfer-cube episodes as rosbag2 MCAP + truth sidecars", """\
   arm sim record --out data/sim --episodes 25
   arm sim record --out data/eval --episodes 10 --seed-start 500 --variants drop,regrasp
-  arm sim record --out bags --episodes 1 --variants regrasp --width 320 --height 240 --camera-hz 5""")
+  arm sim record --out bags --episodes 1 --variants regrasp --width 320 --height 240 --camera-hz 5
+  arm sim record --out data/moved --episodes 40 --rig moved --slowdown 2.7 3.3 --width 224 --height 224""")
     rec.add_argument("--out", required=True, type=Path, help="output folder")
     rec.add_argument("--episodes", type=int, default=25, help="number of episodes (default: 25)")
     rec.add_argument("--seed-start", type=int, default=0, help="first seed; seeds below 1000 are for the "
@@ -30,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--height", type=int, default=480)
     rec.add_argument("--format", choices=("jpeg", "raw"), default="jpeg",
                      help="CompressedImage JPEG or raw rgb8 Image (default: jpeg)")
+    rec.add_argument("--rig", choices=tuple(RIGS), default="default",
+                     help="camera placement: default (the sample bags' and the bundled model's), or moved "
+                          "(every camera elsewhere, for cold-start checks) (default: default)")
     rec.add_argument("--workers", type=int, default=2, help="parallel sim processes (default: 2)")
     rec.set_defaults(handler=cmd_sim_record)
 
@@ -48,7 +53,7 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
         raise ArmError(f"seeds {args.seed_start}..{args.seed_start + args.episodes - 1} reach {EVAL_SEED_START}+, "
                        "which are kept for external evaluation; pass --eval-seeds to use them")
     specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), camera_hz=args.camera_hz,
-                 width=args.width, height=args.height, image_format=args.format)
+                 width=args.width, height=args.height, image_format=args.format, rig=args.rig)
     rows = []
     for summary in tqdm(record_all(specs, args.out, args.workers), total=len(specs), unit="episode",
                         desc="recording", file=sys.stderr):

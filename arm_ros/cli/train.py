@@ -14,103 +14,189 @@ from arm_ros.cli.common import (
     sampling_from,
     setup_inference,
 )
+from arm_ros.core.errors import ArmError
+
+RECIPE_FLAGS = {"d_model": "--d-model", "n_layers": "--layers", "n_heads": "--heads", "epochs": "--epochs",
+                "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
+
+
+def add_label_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--labels", nargs="+", default=[], type=Path, metavar="DIR",
+                   help="folders of <bag>.labels.json files (e.g. arm annotate --emit-labels' OUT/labels), "
+                        "searched before the bags' own folders; human labels win over pseudo-labels")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    tr = command(sub, "train", "train ARM on labelled bags (.truth.json / .labels.json beside each bag)", """\
-  arm train data/sim_train --val data/sim_eval --out models/my_arm --preset trossen_aloha
-  arm train demos/ --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
-  arm train data/sim_train --out /tmp/m --epochs 2 --d-model 128 --layers 8 --heads 4 --lr 3e-4""")
+    tr = command(sub, "train", "train ARM on labelled bags (labels beside each bag or in --labels folders)", """\
+  arm train data/my_robot --out models/my_arm --preset trossen_aloha          # cold-start defaults
+  arm train data/my_robot --labels out/pseudo/labels --out models/my_arm2    # + pseudo-labels
+  arm train demos/ --recipe paper --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
+  arm train data/sim_train --val data/sim_eval --out /tmp/m --epochs 2 --device cuda""")
     tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
+    add_label_args(tr)
+    tr.add_argument("--pseudo-weight", type=float, default=0.5,
+                    help="loss weight of pseudo-labelled episodes against a person's (default: 0.5)")
+    tr.add_argument("--pseudo-confidence", type=float, default=0.0, metavar="P",
+                    help="also drop pseudo-labels whose stored probability is below P (default: keep what "
+                         "arm annotate --label-confidence kept)")
     tr.add_argument("--val", nargs="*", default=[], metavar="PATH", help="held-out bags for per-epoch metrics")
     tr.add_argument("--val-split", type=float, default=0.0, metavar="FRACTION",
                     help="hold out the last FRACTION of the training bags (by name) when --val is not given")
     tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
     add_sampling_args(tr, rate_default=1.0)
+    tr.add_argument("--recipe", choices=("cold-start", "paper"), default="cold-start",
+                    help="defaults for the flags below marked (recipe): cold-start (tens of episodes; d 128, "
+                         "4 layers, 4 heads, 30 epochs, batch 32, lr 3e-4, 100 warm-up steps) or paper (d 512, "
+                         "8 layers, 8 heads, 2 epochs, batch 64, lr 5e-5, 1000 warm-up) (default: cold-start)")
     tr.add_argument("--encoder", choices=("cnn", "clip"), default="cnn")
     tr.add_argument("--clip-path", default="", help="local CLIP ViT-B/32 (Hugging Face directory) for --encoder clip")
     tr.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                     help="encoder input size (default: 96 72 for cnn, 224 224 for clip)")
-    tr.add_argument("--d-model", type=int, default=512)
-    tr.add_argument("--layers", type=int, default=8)
-    tr.add_argument("--heads", type=int, default=8)
+    tr.add_argument("--d-model", type=int, default=None, help="(recipe)")
+    tr.add_argument("--layers", type=int, default=None, help="(recipe)")
+    tr.add_argument("--heads", type=int, default=None, help="(recipe)")
     tr.add_argument("--window", type=int, default=5, help="causal window in ticks (paper: 5)")
+    tr.add_argument("--anchor-hold", type=int, default=2, metavar="K",
+                    help="completion must hold K ticks to anchor progress at 1 (default: 2)")
+    tr.add_argument("--regress-fraction", type=float, default=None, metavar="RHO",
+                    help="progress lost per regressive second (default: measured on labels with progress, else 0.5)")
     add_cache_args(tr)
-    tr.add_argument("--epochs", type=int, default=2, help="(paper: 2)")
-    tr.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 64)")
-    tr.add_argument("--lr", type=float, default=5e-5, help="AdamW learning rate (paper: 5e-5)")
-    tr.add_argument("--weight-decay", type=float, default=1e-3, help="(paper: 1e-3)")
-    tr.add_argument("--warmup", type=int, default=1000, help="warm-up steps, capped at 10%% of training (paper: 1000)")
-    tr.add_argument("--bf16", action="store_true", help="bf16 autocast (faster on CPUs with AMX)")
-    tr.add_argument("--no-augment", action="store_true", help="no image shift/brightness augmentation")
-    tr.add_argument("--seed", type=int, default=0)
+    add_optimiser_args(tr)
     tr.add_argument("--stage-baseline", action="store_true",
                     help="train the SARM-style stage baseline instead (needs ground-truth progress)")
     tr.set_defaults(handler=cmd_train)
+    register_eval(sub)
 
+
+def add_optimiser_args(tr: argparse.ArgumentParser) -> None:
+    tr.add_argument("--epochs", type=int, default=None, help="(recipe)")
+    tr.add_argument("--batch-size", type=int, default=None, help="windows per optimizer step (recipe)")
+    tr.add_argument("--lr", type=float, default=None, help="AdamW learning rate (recipe)")
+    tr.add_argument("--weight-decay", type=float, default=1e-3, help="(paper: 1e-3)")
+    tr.add_argument("--warmup", type=int, default=None, help="warm-up steps, capped at 10%% of training (recipe)")
+    tr.add_argument("--chunk", type=int, default=12, help="ticks encoded together per chunk of windows (default: 12)")
+    tr.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    tr.add_argument("--bf16", action="store_true", help="bf16 autocast (faster on CPUs with AMX and on GPUs)")
+    tr.add_argument("--no-augment", action="store_true", help="no image (or frozen-feature) augmentation")
+    tr.add_argument("--feature-noise", type=float, default=0.01, help="frozen features: Gaussian noise (default: 0.01)")
+    tr.add_argument("--camera-dropout", type=float, default=0.1,
+                    help="frozen features: probability of zeroing a camera's feature per step (default: 0.1)")
+    tr.add_argument("--seed", type=int, default=0)
+
+
+def register_eval(sub: argparse._SubParsersAction) -> None:
     ev = command(sub, "eval", "progress MSE, tri-state accuracy/F1 and success identification on held-out bags", """\
   arm eval data/sim_eval --preset trossen_aloha
   arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""")
     ev.add_argument("paths", nargs="+", metavar="PATH", help="held-out bags with ground truth beside them")
+    add_label_args(ev)
     ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
     ev.add_argument("--json", type=Path, default=None, help="also write the metrics here")
     ev.add_argument("--mode", choices=("expected", "argmax"), default="expected",
                     help="accumulate expected increments or argmax classes (default: expected)")
+    ev.add_argument("--completion-threshold", type=float, default=0.5,
+                    help="completion probability that counts as complete (default: 0.5)")
     add_sampling_args(ev)
     add_runtime_args(ev)
     ev.set_defaults(handler=cmd_eval)
+
+
+def recipe_values(args: argparse.Namespace) -> dict:
+    """The recipe's values, overridden by any of its flags given on the command line."""
+    from arm_ros.training.train import RECIPES
+
+    values = dict(RECIPES[args.recipe])
+    for key in values:
+        given = getattr(args, RECIPE_FLAGS[key].lstrip("-").replace("-", "_"))
+        if given is not None:
+            values[key] = given
+    return values
+
+
+def model_config(args: argparse.Namespace, preset, recipe: dict):
+    """The ModelConfig the flags ask for (a bad value fails with the field's name)."""
+    from arm_ros.model.config import ModelConfig
+
+    size = tuple(args.image_size or ((96, 72) if args.encoder == "cnn" else (224, 224)))
+    return ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
+                       rate_hz=args.rate_hz, d_model=recipe["d_model"], n_layers=recipe["n_layers"],
+                       n_heads=recipe["n_heads"], anchor_hold=args.anchor_hold,
+                       state_order=tuple(f"{s.topic}:{n}" for s in preset.state for n in (s.names or s.indices)))
+
+
+def train_config(args: argparse.Namespace, recipe: dict):
+    import torch
+
+    from arm_ros.training.train import TrainConfig
+
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ArmError(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
+    return TrainConfig(epochs=recipe["epochs"], batch_size=recipe["batch_size"], lr=recipe["lr"],
+                       weight_decay=args.weight_decay, warmup_steps=recipe["warmup_steps"], bf16=args.bf16,
+                       augment=not args.no_augment, feature_noise=args.feature_noise,
+                       camera_dropout=args.camera_dropout, chunk=args.chunk,
+                       regress_fraction=args.regress_fraction, device=args.device, seed=args.seed)
+
+
+def log(line: str) -> None:
+    """Training progress goes to stderr; stdout carries only the checkpoint line."""
+    print(line, file=sys.stderr)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     from arm_ros.core.presets import load_preset
-    from arm_ros.model.config import ModelConfig
-    from arm_ros.training.dataset import load_episodes
-    from arm_ros.training.train import TrainConfig, train
+    from arm_ros.training.dataset import LabelOptions, label_summary, load_episodes
+    from arm_ros.training.train import train
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    preset = load_preset(args.preset)
-    size = tuple(args.image_size or ((96, 72) if args.encoder == "cnn" else (224, 224)))
-    cfg = ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
-                      rate_hz=args.rate_hz, d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
-                      state_order=tuple(f"{s.topic}:{n}" for s in preset.state for n in (s.names or s.indices)))
+    preset, recipe = load_preset(args.preset), recipe_values(args)
+    cfg, tc = model_config(args, preset, recipe), train_config(args, recipe)
     sampling = sampling_from(args, 1.0)
-    train_eps = load_episodes(args.paths, preset, size, args.cache, sampling=sampling)
-    val_eps = load_episodes(args.val, preset, size, args.cache, sampling=sampling) if args.val else []
+    labels = LabelOptions(args.labels, args.pseudo_weight, args.pseudo_confidence)
+    train_eps = load_episodes(args.paths, preset, cfg.image_size, args.cache, sampling=sampling, labels=labels)
+    val_eps = load_episodes(args.val, preset, cfg.image_size, args.cache, sampling=sampling,
+                            labels=labels) if args.val else []
     if not args.val and args.val_split > 0:
         n_val = max(1, round(len(train_eps) * args.val_split))
         train_eps, val_eps = train_eps[:-n_val], train_eps[-n_val:]
-    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-                     warmup_steps=args.warmup, bf16=args.bf16, augment=not args.no_augment, seed=args.seed)
-    print(f"training on {len(train_eps)} episodes ({sum(len(e.steps) for e in train_eps)} ticks), "
-          f"{len(val_eps)} held out", file=sys.stderr)
-    log = lambda line: print(line, file=sys.stderr)  # noqa: E731
+    log(f"training on {len(train_eps)} episodes ({sum(len(e.steps) for e in train_eps)} ticks; labels: "
+        f"{label_summary(train_eps)}), {len(val_eps)} held out")
     if args.stage_baseline:
         from arm_ros.training.stage_baseline import train_stage
 
-        train_stage(train_eps, cfg, tc, args.out, log=log)
+        train_stage(train_eps, cfg, tc, args.out, log=log, cache_dir=args.cache)
     else:
-        train(train_eps, val_eps, cfg, tc, args.out, log=log)
+        result = train(train_eps, val_eps, cfg, tc, args.out, log=log, cache_dir=args.cache)
+        steps = max(1, result.optimizer_steps)
+        log(f"{result.optimizer_steps} optimizer steps in {result.seconds:.1f} s wall, {result.cpu_seconds:.1f} s CPU "
+            f"({1000 * result.seconds / steps:.0f} ms wall, {1000 * result.cpu_seconds / steps:.0f} ms CPU per step)")
+        if not result.saved:
+            print(f"arm: error: no checkpoint written to {args.out}: no epoch gave a finite held-out loss",
+                  file=sys.stderr)
+            return 1
     print(f"checkpoint: {args.out}")
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from arm_ros.pipeline.evaluate import metrics, predict
-    from arm_ros.training.dataset import load_episodes
+    from arm_ros.training.dataset import LabelOptions, load_episodes
 
     engine, preset, sampling = setup_inference(args)
-    episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, sampling=sampling)
-    preds, rate = predict(engine, episodes, args.mode)
-    results = {"ARM": {**metrics(episodes, preds), "steps_per_s": rate, "model": engine.model_id}}
+    episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, sampling=sampling,
+                             labels=LabelOptions(args.labels))
+    preds, rate = predict(engine, episodes, args.mode, args.completion_threshold, args.cache)
+    results = {"ARM": {**metrics(episodes, preds, engine.cfg), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
         from arm_ros.training.stage_baseline import StageEngine, predict_stage
 
         stage = StageEngine(args.baseline, device=args.device, threads=args.threads)
         sp, srate = predict_stage(stage, episodes)
-        results["stage baseline"] = {**metrics(episodes, sp), "steps_per_s": srate, "model": stage.model_id}
+        results["stage baseline"] = {**metrics(episodes, sp, stage.cfg), "steps_per_s": srate,
+                                     "model": stage.model_id}
     print(format_table(results))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
@@ -120,7 +206,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def format_table(results: dict) -> str:
     names = list(results)
     rows = [("episodes (successful / failed)", lambda r: f"{r['episodes']} ({r['n_successful']} / {r['n_failed']})"),
-            ("progress MSE", lambda r: f"{r['progress_mse']:.4f}"),
+            ("progress MSE vs ground truth", lambda r: f"{r['progress_mse']:.4f}"),
+            ("progress MSE vs labels' own", lambda r: f"{r['progress_mse_labels']:.4f}"),
             ("tri-state accuracy", lambda r: f"{r['tri_state_accuracy']:.3f}"),
             ("F1 regress / stagnant / progress",
              lambda r: " / ".join(f"{r['f1'][k]:.2f}" for k in ("regress", "stagnant", "progress"))),

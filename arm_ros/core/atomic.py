@@ -1,6 +1,7 @@
 """Atomic outputs: write beside the destination, then rename, so a reader never sees half a file."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -27,3 +28,10 @@ def atomic_path(dest: str | Path, *, directory: bool = False) -> Iterator[Path]:
         os.replace(tmp, dest)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
+
+
+def write_json(dest: str | Path, obj: object) -> Path:
+    """Write `obj` as indented JSON at `dest`, atomically (small sidecars and metadata files)."""
+    with atomic_path(dest) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    return Path(dest)

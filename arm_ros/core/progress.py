@@ -1,4 +1,5 @@
-"""Global progress reconstruction (paper Sec. 3.3) and the running progress of the live node.
+"""Global progress reconstruction (paper Sec. 3.3), the running progress of the live node, and the
+success rule.
 
 Interval predictions accumulate in units of "progressive steps": a progressive second adds one
 step, a regressive second loses the fraction `regress_fraction` of the progress accumulated so far
@@ -8,18 +9,31 @@ measured on our sim training set, what one regressive second loses is far more u
 fraction of the progress than as an amount (0.46-0.74 by variant, against 0.07-0.47 absolute), so
 the checkpoint stores rho measured on its training set.
 
-Offline, the completion head anchors the curve: P = 1 at the first confident completion and the
-accumulated increments before it are scaled so the start is 0 (eq. in Sec. 3.3). Episodes that
-never complete have no anchor and are scaled by the dataset's reference step count (the mean
+Offline, the completion head anchors the curve: P = 1 at the anchor and the accumulated
+increments before it are scaled so the start is 0 (eq. in Sec. 3.3). The anchor is the first tick
+of the first run of `hold` consecutive ticks (default 2) whose completion probability reaches the
+threshold; a run that reaches the episode's last tick anchors however short it is (the episode
+ended complete), and a run that starts at the episode's first tick is ignored (a task is not
+complete before anything happened; such a run would make the whole curve 1). One spike of
+completion therefore no longer decides the curve. We chose a held run over the
+completion-weighted estimate (a blend of 1 and the accumulated curve weighted by completion)
+because the live node can apply the same rule causally, and a run is what a person reads off the
+plot. Episodes without an anchor are scaled by the dataset's reference step count (the mean
 number of progressive steps in successful training episodes). DAgger fragments do not start at
 the task's beginning, so `fragment=True` counts back from the anchor (or up from `start`) in
 reference steps instead of stretching the fragment to span 0..1.
+
+An episode is called successful when the completion probability of its final state (its last
+valid tick) reaches the threshold: the paper's success identification (Table 1) classifies the
+final state.
 """
 from __future__ import annotations
 
 import numpy as np
 
 MODES = ("expected", "argmax")
+HOLD_TICKS = 2  # consecutive confident ticks that anchor progress at 1
+STAGNANT = (0.0, 1.0, 0.0)
 
 
 def class_weights(probs: np.ndarray, mode: str = "expected") -> np.ndarray:
@@ -46,16 +60,25 @@ def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected
     return np.asarray(raw)
 
 
+def anchor_tick(completion: np.ndarray, threshold: float = 0.5, hold: int = HOLD_TICKS) -> int | None:
+    """The first tick of the first run of >= `hold` ticks with completion >= threshold (a run
+    reaching the last tick counts whatever its length; a run starting at tick 0 never does)."""
+    done = np.nan_to_num(np.asarray(completion, dtype=np.float64)) >= threshold
+    edges = np.diff(np.r_[0, done.astype(np.int8), 0])
+    for start, stop in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        if start > 0 and (stop - start >= hold or stop == len(done)):
+            return int(start)
+    return None
+
+
 def reconstruct(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float = 0.5,
                 mode: str = "expected", threshold: float = 0.5, fragment: bool = False,
-                start: float = 0.0) -> np.ndarray:
+                start: float = 0.0, hold: int = HOLD_TICKS) -> np.ndarray:
     """Progress per tick from N-1 interval predictions and N completion probabilities."""
-    completion = np.asarray(completion, dtype=np.float64)
     raw = accumulate(probs, regress_fraction, mode, start * ref_steps if fragment else 0.0)
-    anchors = np.flatnonzero(completion >= threshold)
-    if not len(anchors):
+    t = anchor_tick(completion, threshold, hold)
+    if t is None:
         return np.clip(raw / ref_steps, 0, 1).astype(np.float32)
-    t = anchors[0]
     scale = ref_steps if fragment or raw[t] <= 0 else raw[t]
     progress = 1 - (raw[t] - raw) / scale  # before the anchor: count back from 1
     after = np.maximum.accumulate(raw[t:])  # after it: only losses below the best so far count
@@ -63,17 +86,55 @@ def reconstruct(probs: np.ndarray, completion: np.ndarray, ref_steps: float, reg
     return np.clip(progress, 0, 1).astype(np.float32)
 
 
+def clean_predictions(probs: np.ndarray, completion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Model outputs with NaN where a tick or interval touched an invalid tick -> unknown intervals
+    count as stagnant, unknown ticks as not complete."""
+    probs = np.asarray(probs, dtype=np.float64)
+    clean = np.where(np.isnan(probs).any(1, keepdims=True), STAGNANT, probs)
+    return clean, np.nan_to_num(np.asarray(completion, dtype=np.float64), nan=0.0)
+
+
+def reconstruct_predictions(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float,
+                            mode: str = "expected", threshold: float = 0.5, hold: int = HOLD_TICKS,
+                            fragment: bool = False, start: float = 0.0) -> np.ndarray:
+    """`reconstruct` over raw model outputs (N-1 interval probabilities and N completions, NaN
+    where invalid): what `arm annotate` and `arm eval` both report."""
+    clean, comp = clean_predictions(probs, completion)
+    return reconstruct(clean, comp, ref_steps, regress_fraction, mode, threshold, fragment, start, hold)
+
+
+def label_progress(labels: np.ndarray, completion: np.ndarray, ref_steps: float,
+                   regress_fraction: float = 0.5) -> np.ndarray:
+    """Progress a set of tri-state labels stands for: the labels as certain predictions (unlabelled
+    intervals stagnant), anchored by the completion target, through `reconstruct`."""
+    labels = np.asarray(labels)
+    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
+    return reconstruct(probs, completion, ref_steps, regress_fraction, "argmax", hold=1)
+
+
+def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:
+    """The success rule: the completion probability of the last valid (non-NaN) tick >= threshold."""
+    known = np.asarray(completion, dtype=np.float64)
+    known = known[~np.isnan(known)]
+    return bool(len(known) and known[-1] >= threshold)
+
+
 class RunningProgress:
     """Causal progress for the live node: accumulate steps scaled by the reference step count,
-    snap to 1 on confident completion, stay in [0, 1]. `reset()` at an episode boundary."""
+    snap to 1 once completion has held for `hold` consecutive ticks (not counting a run that began
+    at the episode's first tick), stay in [0, 1]. `reset()` at an episode boundary."""
 
     def __init__(self, ref_steps: float, regress_fraction: float = 0.5, mode: str = "expected",
-                 threshold: float = 0.5) -> None:
+                 threshold: float = 0.5, hold: int = HOLD_TICKS) -> None:
         self.ref_steps, self.regress_fraction, self.mode, self.threshold = ref_steps, regress_fraction, mode, threshold
-        self.value = 0.0
+        self.hold = hold
+        self.reset()
 
     def reset(self) -> None:
         self.value = 0.0
+        self.run = 0  # consecutive confident ticks so far
+        self.ticks = 0
+        self.run_from_start = False
 
     def update(self, probs: np.ndarray | None, completion: float) -> float:
         """Add one interval (None for the first tick of an episode) and return the progress."""
@@ -81,6 +142,11 @@ class RunningProgress:
             weights = class_weights(np.asarray(probs)[None], self.mode)[0]
             raw = step(self.value * self.ref_steps, weights, self.regress_fraction)
             self.value = float(np.clip(raw / self.ref_steps, 0, 1))
-        if completion >= self.threshold:
+        confident = completion >= self.threshold
+        if confident and self.run == 0:
+            self.run_from_start = self.ticks == 0
+        self.run = self.run + 1 if confident else 0
+        self.ticks += 1
+        if self.run >= self.hold and not self.run_from_start:
             self.value = 1.0
         return self.value

@@ -1,5 +1,7 @@
-"""Bag and file I/O: reading episodes from rosbag2/MCAP, writing bags, salvage of damaged ones, the one
-image decoder, the rosbags typestore, Parquet tables, plots, and cutting takeover fragments.
+"""Bag and file I/O: reading episodes from rosbag2/MCAP (a recording's files as one, however split,
+compressed or missing metadata), writing bags, salvage of damaged ones, `arm reindex`, the one
+image decoder, the rosbags typestore, Parquet tables, plots, cutting takeover fragments, and a LeRobot
+dataset's episode lengths (`lerobot`).
 
 Names are imported on first use, so `arm_ros.io.images` (used by the sampler) stays light.
 """
@@ -8,7 +10,7 @@ from importlib import import_module
 _PUBLIC = {
     "EpisodeReader": "reader", "find_bags": "discover", "bag_name": "discover", "BagWriter": "writer",
     "compressed_msg": "writer", "image_msg": "writer", "joint_state_msg": "writer", "decode_image": "images",
-    "typestore": "typestore", "write_table": "tables",
+    "typestore": "typestore", "write_table": "tables", "open_recording": "recording", "reindex": "reindex",
 }
 __all__ = sorted(_PUBLIC)
 

@@ -1,10 +1,30 @@
-"""Finding bags: rosbag2 directories, standalone .mcap files, and folders that hold either."""
+"""Finding bags: rosbag2 directories, standalone .mcap/.db3 files, and folders that hold either.
+
+A recording is one episode. A directory with metadata.yaml is one recording. Without it (the
+recorder was killed before writing it), the storage files directly inside a directory are one
+recording when they are rosbag2's split files (`<name>_0.mcap`, `<name>_1.mcap`, ...) whose time
+ranges chain, or when their time ranges chain end to start; they are separate bags when no two of
+them chain (e.g. sim episodes that all start at the same instant). Anything in between is refused
+with the list of files found, rather than guessed.
+"""
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 from arm_ros.core.errors import BagError
+from arm_ros.core.time import NS
+
+METADATA = "metadata.yaml"
+STORAGE_SUFFIXES = (".mcap", ".db3")
+COMPRESSED_SUFFIXES = (".mcap.zstd", ".db3.zstd")
+SPLIT_NAME = re.compile(r"(?P<stem>.+)_(?P<index>\d+)(?P<suffix>\.mcap|\.db3)")
+# consecutive split files: the next starts at most this long after the previous one's last message ...
+CHAIN_GAP_NS = NS
+# ... or this much before it (receive times of different topics are stamped by different threads)
+CHAIN_OVERLAP_NS = NS // 10
 
 
 def bag_name(path: Path) -> str:
@@ -19,22 +39,117 @@ def bag_fingerprint(path: Path) -> list:
     return [str(path.resolve()), [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files]]
 
 
+def reindex_hint(path: Path) -> str:
+    return f"write one with `arm reindex {path} --out NEW_DIR` (copies the files; the input is not changed)"
+
+
+def storage_files(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.iterdir() if p.is_file() and p.suffix in STORAGE_SUFFIXES)
+
+
+def compressed_files(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.iterdir() if p.is_file() and p.name.endswith(COMPRESSED_SUFFIXES))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How the storage files directly inside a directory without metadata.yaml form bags."""
+
+    recording: list[Path]  # the files of one recording, in time order (empty: none)
+    standalone: list[Path]  # files that are bags of their own
+
+
+def _split_order(files: list[Path]) -> list[Path] | None:
+    """The files in index order when all are one rosbag2 split set (`<stem>_<k>`), else None."""
+    matches = [SPLIT_NAME.fullmatch(p.name) for p in files]
+    if not all(matches) or len({(m["stem"], m["suffix"]) for m in matches}) != 1:
+        return None
+    by_index = {int(m["index"]): p for m, p in zip(matches, files)}
+    absent = sorted(set(range(max(by_index) + 1)) - set(by_index))
+    if absent:
+        m = matches[0]
+        names = ", ".join(f"{m['stem']}_{k}{m['suffix']}" for k in absent)
+        raise BagError(f"{files[0].parent}: split files {', '.join(p.name for p in files)} without {METADATA}: "
+                       f"{names} {'is' if len(absent) == 1 else 'are'} missing")
+    return [by_index[k] for k in sorted(by_index)]
+
+
+def _chains(a: tuple[int, int] | None, b: tuple[int, int] | None) -> bool:
+    """Does the file spanning `b` continue the one spanning `a` (spans: first, one past last message)?"""
+    return a is not None and b is not None and -CHAIN_OVERLAP_NS <= b[0] - (a[1] - 1) <= CHAIN_GAP_NS \
+        and b[1] >= a[1]
+
+
+def _ambiguous(directory: Path, files: list[Path], why: str) -> BagError:
+    names = " ".join(p.name for p in files)
+    return BagError(f"{directory}: no {METADATA}, and the files {', '.join(p.name for p in files)} {why}; "
+                    "give the files one by one to read them as separate bags, or make them one recording with "
+                    f"`arm reindex {directory} --out NEW_DIR --files {names}` (in their order)")
+
+
+def dir_layout(directory: Path) -> Layout:
+    """Group a metadata-less directory's storage files into one recording or separate bags."""
+    from arm_ros.io.recording import file_span  # reading spans needs the storage readers
+
+    files = storage_files(directory)
+    if len(files) <= 1:  # a lone database is a recording whose recorder was killed; a lone .mcap a bag
+        return Layout(files, []) if files and files[0].suffix == ".db3" else Layout([], files)
+    spans = {p: file_span(p) for p in files}
+    split = _split_order(files)
+    if split is not None:
+        if all(_chains(spans[a], spans[b]) for a, b in zip(split, split[1:])):
+            return Layout(split, [])
+        raise _ambiguous(directory, split, "are named as rosbag2 split files but their time ranges do not chain")
+    ordered = sorted(files, key=lambda p: (spans[p] or (0, 0), p.name))
+    links = [_chains(spans[a], spans[b]) for a, b in zip(ordered, ordered[1:])]
+    if not any(links):
+        return Layout([], files)
+    if all(links) and len({p.suffix for p in files}) == 1:
+        return Layout(ordered, [])
+    raise _ambiguous(directory, ordered, "chain in time only in part (one recording or several?)")
+
+
+def recording_files(directory: Path) -> list[Path]:
+    """The storage files of the one recording in a metadata-less directory, in time order."""
+    layout = dir_layout(directory)
+    if layout.standalone:
+        raise BagError(f"{directory}: holds {len(layout.standalone)} separate bags, not one recording: "
+                       f"{', '.join(p.name for p in layout.standalone)}")
+    return layout.recording
+
+
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
-    """Expand PATHs into bags: rosbag2 directories, .mcap files, and folders holding either."""
+    """Expand PATHs into bags: rosbag2 directories, storage files, and folders holding either."""
     found: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
             raise BagError(f"{p}: no such file or directory")
         if p.is_file():
-            if p.suffix not in (".mcap", ".db3"):
-                raise BagError(f"{p}: not a bag (expected a rosbag2 directory or a .mcap file)")
+            found.append(_file_bag(p))
+        elif (p / METADATA).is_file():
             found.append(p)
-        elif (p / "metadata.yaml").is_file() or any(p.glob("*.db3")):  # no metadata: recorder was killed
-            found.append(p)
-        else:  # a folder of bags: take .mcap files and bag directories, ignore anything else
-            for child in sorted(p.iterdir()):
-                if child.is_dir():
-                    found.extend(find_bags([child]))
-                elif child.suffix == ".mcap":
-                    found.append(child)
+        else:
+            found.extend(_folder_bags(p))
+    return found
+
+
+def _file_bag(path: Path) -> Path:
+    if path.name.endswith(COMPRESSED_SUFFIXES):
+        raise BagError(f"{path}: a zstd-compressed storage file is read through its bag's {METADATA}; if that is "
+                       f"missing, {reindex_hint(path.parent)}")
+    if path.suffix not in STORAGE_SUFFIXES:
+        raise BagError(f"{path}: not a bag (expected a rosbag2 directory, a .mcap or a .db3 file)")
+    return path
+
+
+def _folder_bags(folder: Path) -> list[Path]:
+    """A metadata-less directory: one recording, compressed files that need metadata (reported when the
+    bag is opened), or a folder of bags (its storage files and, recursively, its subdirectories)."""
+    layout = dir_layout(folder)
+    if layout.recording or (compressed_files(folder) and not layout.standalone):
+        return [folder]
+    found = list(layout.standalone)
+    for child in sorted(folder.iterdir()):
+        if child.is_dir():
+            found.extend(find_bags([child]))
     return found

@@ -1,20 +1,21 @@
-"""Read ALOHA episodes from rosbag2 directories (sqlite3 or MCAP storage) and standalone .mcap files.
+"""Read ALOHA episodes from rosbag2 directories (sqlite3 or MCAP storage) and standalone .mcap/.db3 files.
 
 Each 1 Hz tick reads only the messages of the last `max_age_s` (the storages' time indexes seek
-there) and decodes only the one message per stream that the sampler picks.
+there) and decodes only the one message per stream that the sampler picks. The files of a
+recording (split, compressed, without metadata.yaml, damaged) are opened by `io.recording`.
 """
 from __future__ import annotations
 
 import logging
+import struct
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from rosbags.interfaces import Connection
-from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import Reader  # noqa: F401 - re-exported: tests read written bags with it
 
-from arm_ros.core.errors import ArmError, BagError
+from arm_ros.core.errors import BagError
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import (
     Record,
@@ -24,12 +25,18 @@ from arm_ros.core.sampling import (
     header_stamp_ns,
     tick_times,
 )
-from arm_ros.core.time import seconds
+from arm_ros.core.time import NS, seconds
 from arm_ros.io.discover import bag_name
-from arm_ros.io.salvage import SalvagedBag, salvage
+from arm_ros.io.recording import BagDamage, Recording, open_recording
+from arm_ros.io.salvage import Conn
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, typestore
 
+MAX_SPAN_NS = 3600 * NS  # an episode longer than this is checked for a silence that ends it:
+MAX_SILENCE_NS = 600 * NS  # no message for this long, which a damaged log time leaves behind
 log = logging.getLogger("arm_ros.bag")
+# what changes the episode a user gets (a file cut by damage, files read as one recording without
+# metadata.yaml): the CLI shows these without -v
+notice_log = logging.getLogger("arm_ros.bag.notice")
 
 class EpisodeReader:
     """Causal 1 Hz ticks of one bag, as the preset maps its topics to cameras and state.
@@ -52,24 +59,23 @@ class EpisodeReader:
         self.warnings: list[str] = []
         self._warned: set[tuple[str, str]] = set()
         self._store = typestore()
+        self._end_ns: int | None = None
         self._reader = self._open()
-        self.streams = self._resolve_streams()
+        try:
+            self.streams = self._resolve_streams()
+        except BaseException:
+            self.close()
+            raise
         self._sampler = TickSampler(preset, {k: v[0] for k, v in self.streams.items()}, sampling,
                                     image_size=image_size, source=str(self.path), warn=self._warn)
 
-    def _open(self) -> Reader | SalvagedBag:
-        try:
-            reader = Reader(self.path)
-            reader.open()
-            return reader
-        except Exception as exc:  # rosbags raises several types for unreadable bags
-            problem = str(exc)
-        salvaged = salvage(self.path)
-        if salvaged is None:
-            raise BagError(f"{self.path}: cannot open bag: {problem}")
-        self._warn(("bag", "salvaged"), f"{self.path}: damaged ({problem}; {salvaged.error}); using the "
-                   f"{salvaged.message_count} messages before the damage, up to {seconds(salvaged.end_time)}")
-        return salvaged
+    def _open(self) -> Recording:
+        recording = open_recording(self.path)
+        for text in recording.warnings:
+            self._warn(("bag", text), text)
+        for text in recording.notices:
+            self._warn(("bag", text), text, notice=True)
+        return recording
 
     def __enter__(self) -> EpisodeReader:
         return self
@@ -81,13 +87,13 @@ class EpisodeReader:
         self._reader.close()
 
     # -- topics -------------------------------------------------------------------------------
-    def _resolve_streams(self) -> dict[str, tuple[str, str, list[Connection]]]:
+    def _resolve_streams(self) -> dict[str, tuple[str, str, list[Conn]]]:
         """stream key -> (topic, msgtype, connections). Cameras take TOPIC or TOPIC/compressed."""
-        by_topic: dict[str, list[Connection]] = defaultdict(list)
+        by_topic: dict[str, list[Conn]] = defaultdict(list)
         for conn in self._reader.connections:
             by_topic[conn.topic].append(conn)
         available = ", ".join(f"{t} [{c[0].msgtype}]" for t, c in sorted(by_topic.items())) or "none"
-        streams: dict[str, tuple[str, str, list[Connection]]] = {}
+        streams: dict[str, tuple[str, str, list[Conn]]] = {}
         for cam in CAMERAS:
             base = self.preset.cameras[cam]
             for topic, msgtype in ((base, IMAGE), (f"{base}/compressed", COMPRESSED_IMAGE)):
@@ -121,22 +127,58 @@ class EpisodeReader:
 
     @property
     def end_ns(self) -> int:
-        return self._reader.end_time - 1  # rosbags' end_time is one past the last message
+        """The last message's log time, or, past a silence a damaged time stamp leaves, the last before it."""
+        if self._end_ns is None:
+            self._end_ns = self._last_before_silence(self._reader.end_time - 1)  # end_time: one past the last
+        return self._end_ns
 
-    def _warn(self, key: tuple[str, str], text: str) -> None:
+    def _last_before_silence(self, end_ns: int) -> int:
+        """`end_ns`, unless the episode spans more than MAX_SPAN_NS and its messages fall silent for more
+        than MAX_SILENCE_NS first (one log time of 2106 among those of today): then the last message
+        before that silence, with a damage warning. Reads message times only for such long spans."""
+        start_ns = self._reader.start_time
+        if end_ns - start_ns <= MAX_SPAN_NS:
+            return end_ns
+        last = None
+        try:
+            for _, rec in self._timed([c for _, _, cs in self.streams.values() for c in cs]):
+                if last is not None and rec.recv_ns - last > MAX_SILENCE_NS:
+                    self._warn(("bag", "silence"), f"{self.path}: no message from {seconds(last)} to "
+                               f"{seconds(rec.recv_ns)} (a damaged time stamp?); the episode ends at "
+                               f"{seconds(last)}", notice=True)
+                    return last
+                last = rec.recv_ns
+        except BagDamage as exc:
+            self._warn(("bag", "tail"), f"{exc}; using the messages before it", notice=True)
+        return end_ns if last is None else last
+
+    def _warn(self, key: tuple[str, str], text: str, *, notice: bool = False) -> None:
         if key not in self._warned:
             self._warned.add(key)
             self.warnings.append(text)
-            log.warning(text)
+            (notice_log if notice else log).warning(text)
 
     # -- sampling -----------------------------------------------------------------------------
+    def _timed(self, conns: list[Conn], start_ns: int | None = None, stop_ns: int | None = None
+               ) -> Iterator[tuple[Conn, Record]]:
+        """Undecoded records of `conns` received in [start, stop); a message too short to hold a
+        header is skipped with a warning (its stamp cannot be known without one)."""
+        for conn, recv_ns, raw in self._reader.messages(conns, start=start_ns, stop=stop_ns):
+            try:
+                stamp_ns = header_stamp_ns(raw)
+            except (IndexError, struct.error):
+                self._warn((conn.topic, "header"), f"{self.path}: {conn.topic} at {seconds(recv_ns)}: message of "
+                           f"{len(raw)} bytes has no complete header; such messages are skipped")
+                continue
+            yield conn, Record(stamp_ns=stamp_ns, recv_ns=recv_ns, raw=raw)
+
     def _records(self, start_ns: int, stop_ns: int) -> dict[str, list[Record]]:
         """Undecoded records of every stream received in [start, stop)."""
         key_of = {c.id: key for key, (_, _, conns) in self.streams.items() for c in conns}
         conns = [c for _, _, cs in self.streams.values() for c in cs]
         out: dict[str, list[Record]] = defaultdict(list)
-        for conn, recv_ns, raw in self._reader.messages(conns, start=start_ns, stop=stop_ns):
-            out[key_of[conn.id]].append(Record(stamp_ns=header_stamp_ns(raw), recv_ns=recv_ns, raw=raw))
+        for conn, rec in self._timed(conns, start_ns, stop_ns):
+            out[key_of[conn.id]].append(rec)
         return out
 
     def _check_order(self, key: str, records: list[Record]) -> None:
@@ -150,22 +192,32 @@ class EpisodeReader:
                            f"header stamp {seconds(rec.stamp_ns)}")
 
     def stream_stamps_ns(self, key: str) -> np.ndarray:
-        """Times (per stamp_source) of every message of a stream, read without decoding them."""
-        _, _, conns = self.streams[key]
-        times = [header_stamp_ns(raw) if self.stamp_source == "header" else recv
-                 for _, recv, raw in self._reader.messages(conns)]
-        return np.asarray(times, dtype=np.int64)
+        """Times (per stamp_source) of every message of a stream, read without decoding them; up to
+        the damage when a file is cut. A time farther from the stream's median than the episode is
+        long (a damaged stamp) is left out with a warning: a frame there would stretch the episode."""
+        times: list[int] = []
+        try:
+            for _, rec in self._timed(self.streams[key][2], stop_ns=self.end_ns + 1):
+                times.append(rec.time(self.stamp_source))
+        except BagDamage as exc:
+            self._warn(("bag", "tail"), f"{exc}; using the messages before it", notice=True)
+        out = np.asarray(times, dtype=np.int64)
+        far = np.abs(out - int(np.median(out))) > self.end_ns - self.start_ns + NS if len(out) else out.astype(bool)
+        if far.any():
+            self._warn((key, "far"), f"{self.path}: {self.streams[key][0]}: {int(far.sum())} message times far "
+                       f"outside the episode (e.g. {seconds(int(out[far][0]))}); not used as frames", notice=True)
+        return out[~far]
 
     def first_tick_ns(self) -> int:
         """Ticks start at the first instant at which every stream has a message: the latest of
         the streams' first times (stamps or receive times, per stamp_source)."""
         firsts = []
-        for key, (topic, _, conns) in self.streams.items():
-            try:
-                _, recv_ns, raw = next(self._reader.messages(conns))
-            except StopIteration:
-                raise BagError(f"{self.path}: topic {topic} has no messages") from None
-            firsts.append(header_stamp_ns(raw) if self.stamp_source == "header" else recv_ns)
+        for topic, _, conns in self.streams.values():
+            first = next(self._timed(conns), None)
+            if first is None:
+                raise BagError(f"{self.path}: topic {topic}: none of its {sum(c.msgcount for c in conns)} "
+                               "messages can be read")
+            firsts.append(first[1].time(self.stamp_source))
         return max(firsts)
 
     def tick_times(self) -> list[int]:
@@ -177,17 +229,24 @@ class EpisodeReader:
         for index, t_ns in enumerate(times):
             try:
                 records = self._records(t_ns - self.max_age_ns, t_ns + self.latency_ns + 1)
-            except ArmError:
-                raise
-            except Exception as exc:  # a damaged bag raises rosbags' errors and the storages' low-level ones
-                self._warn(("bag", "tail"), f"{self.path}: unreadable after {seconds(t_ns)} ({exc}); "
-                           f"using the {index} readable ticks")
+            except BagDamage as exc:
+                self._warn(("bag", "tail"), f"{exc}; the episode is cut at {seconds(t_ns)}: using the {index} "
+                           "readable ticks", notice=True)
                 return
             yield self._tick(index, t_ns, records)
 
     def _tick(self, index: int, t_ns: int, records: dict[str, list[Record]]) -> Tick:
         for key in self.streams:
             self._check_order(key, records.get(key, []))
-        return self._sampler.build(index, t_ns, records,
-                                   lambda key, rec: self._store.deserialize_cdr(rec.raw, self.streams[key][1]))
+        return self._sampler.build(index, t_ns, records, self._decode)
+
+    def _decode(self, key: str, rec: Record) -> object:
+        """A record's message; a message that is not valid CDR for its type (a wrong length, a cut
+        string, flipped bytes) is a BagError, which makes its tick a skipped one, not a crash."""
+        msgtype = self.streams[key][1]
+        try:
+            return self._store.deserialize_cdr(rec.raw, msgtype)
+        except Exception as exc:  # rosbags' SerdeError and the struct/index/unicode errors of a bad buffer
+            raise BagError(f"cannot deserialize its {msgtype.split('/')[-1]} ({len(rec.raw)} bytes): "
+                           f"{type(exc).__name__}: {exc}") from None
 

@@ -1,8 +1,10 @@
-"""Salvage the readable part of a bag whose tail is damaged (a recorder killed mid-write, a full disk).
+"""Salvage the readable part of a damaged storage file (a recorder killed mid-write, a full disk, a
+lost chunk or page).
 
-rosbags needs an MCAP footer and an intact sqlite3 file; when opening fails, these readers scan
-the file from the start and keep every message up to the first damaged record. They read the
-file only (sqlite3 opens it immutable), never repair or touch it.
+rosbags needs an MCAP footer and an intact sqlite3 file; when opening one fails, these readers scan
+the file from the start and keep every message up to the first damaged record (`io.recording` does
+this per file of a recording). They read the file only (sqlite3 opens it immutable), never repair
+or touch it.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from pathlib import Path
 
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
+from rosbags.rosbag2.metadata import ReaderMetadata
 
 
 @dataclass(frozen=True)
@@ -27,7 +30,8 @@ class Conn:
 
 
 class SalvagedBag:
-    """In-memory messages of a damaged bag, with the Reader interface EpisodeReader needs."""
+    """In-memory messages of a damaged storage file, with the interface of rosbags' storage readers
+    that a Recording uses (connections, metadata, messages, close)."""
 
     def __init__(self, connections: list[Conn], messages: list[tuple[int, int, bytes]], error: str) -> None:
         self.connections = connections
@@ -37,6 +41,8 @@ class SalvagedBag:
         self.message_count = len(messages)
         self.start_time = self._times[0] if messages else 0
         self.end_time = self._times[-1] + 1 if messages else 0
+        self.metadata = ReaderMetadata(self.end_time - self.start_time, self.start_time, self.end_time,
+                                       self.message_count, None, None, None, None)
 
     def messages(self, connections: Collection[Conn], start: int | None = None,
                  stop: int | None = None) -> Iterator[tuple[Conn, int, bytes]]:
@@ -59,6 +65,8 @@ def _with_counts(conns: dict[int, tuple[str, str]], messages: list[tuple[int, in
 
 
 def salvage_mcap(path: Path) -> SalvagedBag:
+    """Every message before the first damaged record whose channel is declared anywhere before it: a
+    channel whose chunk was lost may still be declared again in the summary section."""
     schemas: dict[int, str] = {}
     conns: dict[int, tuple[str, str]] = {}
     messages: list[tuple[int, int, bytes]] = []
@@ -70,10 +78,11 @@ def salvage_mcap(path: Path) -> SalvagedBag:
                     schemas[record.id] = record.name
                 elif isinstance(record, Channel):
                     conns[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-                elif isinstance(record, Message) and record.channel_id in conns:
+                elif isinstance(record, Message):
                     messages.append((record.channel_id, record.log_time, bytes(record.data)))
         except Exception as exc:  # the damaged record: everything before it is good
-            error = f"{type(exc).__name__}: {exc}"
+            error = f"{type(exc).__name__}: {exc}" if str(exc) else "the file ends mid-record"
+    messages = [m for m in messages if m[0] in conns]
     return SalvagedBag(_with_counts(conns, messages), messages, error)
 
 
@@ -92,11 +101,7 @@ def salvage_sqlite3(path: Path) -> SalvagedBag:
     return SalvagedBag(_with_counts(conns, messages), messages, error)
 
 
-def salvage(path: Path) -> SalvagedBag | None:
-    """Salvage a bag directory or .mcap file; None when nothing readable is found."""
-    files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
-    if len(files) != 1:
-        return None
-    data = files[0]
-    bag = salvage_mcap(data) if data.suffix == ".mcap" else salvage_sqlite3(data)
+def salvage_file(path: Path) -> SalvagedBag | None:
+    """Salvage one .mcap or .db3 file; None when nothing readable is found."""
+    bag = salvage_mcap(path) if path.suffix == ".mcap" else salvage_sqlite3(path)
     return bag if bag.message_count else None

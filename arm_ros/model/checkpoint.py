@@ -28,11 +28,35 @@ def save_checkpoint(model: ArmModel, path: str | Path, extra: dict | None = None
     return path
 
 
-def model_id(path: str | Path) -> str:
-    """Checkpoint name plus the first 8 hex digits of its weights' sha256."""
+def frozen_encoder_digest(model: ArmModel) -> str:
+    """sha256 of a frozen encoder's tensors (CLIP's weights and task embedding), which the checkpoint
+    does not store: swapping the CLIP weights behind a clip_path changes it; "" for a trained encoder,
+    whose weights are in model.safetensors."""
+    if model.encoder.trainable:
+        return ""
+    h = hashlib.sha256()
+    tensors = {**dict(model.encoder.named_parameters()), **dict(model.encoder.named_buffers())}
+    for name, tensor in sorted(tensors.items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+    return h.hexdigest()
+
+
+def model_id(path: str | Path, model: ArmModel | None = None) -> str:
+    """Checkpoint name plus 8 hex digits of a sha256 over everything its outputs depend on: the weights,
+    the config (less clip_path, a machine's own path, and state_order, documentation) and, given the
+    loaded `model`, a frozen encoder's own weights. Published with every ArmReward, so equal ids mean
+    equal outputs across machines."""
     path = Path(path)
-    digest = hashlib.sha256((path / WEIGHTS).read_bytes()).hexdigest()[:8]
-    return f"{path.name}@{digest}"
+    h = hashlib.sha256((path / WEIGHTS).read_bytes())
+    cfg, _ = load_config(path)
+    if model is not None:
+        cfg = model.cfg
+    h.update(json.dumps({k: v for k, v in cfg.to_dict().items() if k not in ("clip_path", "state_order")},
+                        sort_keys=True).encode())
+    if model is not None:
+        h.update(frozen_encoder_digest(model).encode())
+    return f"{path.name}@{h.hexdigest()[:8]}"
 
 
 def load_config(path: str | Path) -> tuple[ModelConfig, dict]:
@@ -51,10 +75,27 @@ def _plain(value: object) -> object:
     return tuple(value) if isinstance(value, (list, tuple)) else value
 
 
-def load_checkpoint(path: str | Path, expect: dict | None = None, clip_path: str | None = None) -> ArmModel:
-    """Load a checkpoint; `expect` maps config fields to the values the caller needs (e.g. cameras)."""
+ARM_KIND = "arm"
+# what each kind of checkpoint is for, to say so when one is given where the other belongs
+KIND_USE = {ARM_KIND: "an ARM model (--model)", "stage_baseline": "a stage baseline from `arm train "
+            "--stage-baseline` (--baseline)"}
+
+
+def check_kind(path: Path, meta: dict, kind: str) -> None:
+    """Refuse a checkpoint of another kind (an ARM model given as a stage baseline, or the reverse)
+    instead of loading the weights it shares and running heads it does not have."""
+    have = str(meta.get("kind", ARM_KIND))
+    if have != kind:
+        raise ArmError(f"{path}: this checkpoint is {KIND_USE.get(have, repr(have))}, not "
+                       f"{KIND_USE.get(kind, repr(kind))}")
+
+
+def load_checkpoint(path: str | Path, expect: dict | None = None, clip_path: str | None = None,
+                    kind: str = ARM_KIND) -> ArmModel:
+    """Load a checkpoint of `kind`; `expect` maps config fields to the values the caller needs (e.g. cameras)."""
     path = Path(path)
-    cfg, _ = load_config(path)
+    cfg, meta = load_config(path)
+    check_kind(path, meta, kind)
     if clip_path:
         cfg.clip_path = clip_path
     for key, value in (expect or {}).items():

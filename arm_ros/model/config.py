@@ -1,9 +1,21 @@
-"""One dataclass holds every choice a checkpoint depends on; it is saved beside the weights."""
+"""One dataclass holds every choice a checkpoint depends on; it is saved beside the weights.
+
+Fields are checked when the config is made (`__post_init__`), so a bad value in a command line or
+in a checkpoint's config.json fails with a message that names the field, not deep in a forward pass.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 
+from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import CAMERAS, STATE_DIM
+
+ENCODERS = ("cnn", "clip")
+
+
+class ConfigError(ArmError, ValueError):
+    """A ModelConfig field has a value no model can be built with (the CLI prints it as one line)."""
 
 
 @dataclass
@@ -30,6 +42,51 @@ class ModelConfig:
     state_std: tuple[float, ...] = field(default_factory=lambda: (1.0,) * STATE_DIM)
     ref_progress_steps: float = 10.0  # mean number of progressive steps in successful episodes
     regress_fraction: float = 0.5  # mean fraction of the progress lost in one regressive step
+    anchor_hold: int = 2  # consecutive confident ticks that anchor progress at 1 (core.progress)
+
+    def __post_init__(self) -> None:
+        self.image_size = tuple(self.image_size)
+        for problem in self.problems():
+            raise ConfigError(f"model config: {problem}")
+
+    def problems(self) -> list[str]:
+        """What is wrong with the fields, one line each (empty when the config is usable)."""
+        out = []
+        if self.encoder not in ENCODERS:
+            out.append(f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}")
+        if len(self.image_size) != 2 or min(self.image_size) < 8:
+            out.append(f"image_size must be (width, height), each >= 8 pixels, got {self.image_size!r}")
+        for name, low in (("cnn_width", 8), ("window", 2), ("d_model", 1), ("n_layers", 1), ("n_heads", 1),
+                          ("state_dim", 1), ("anchor_hold", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < low:
+                why = " (the interval head compares consecutive frames)" if name == "window" else ""
+                out.append(f"{name} must be an integer >= {low}{why}, got {value!r}")
+        if not out and self.d_model % self.n_heads:
+            out.append(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if not out and self.cnn_width % 8:
+            out.append(f"cnn_width must be a multiple of 8 (the encoder's GroupNorm has 8 groups), got {self.cnn_width}")
+        out += self._range_problems()
+        return out
+
+    def _range_problems(self) -> list[str]:
+        out = []
+        if not (isinstance(self.rate_hz, (int, float)) and self.rate_hz > 0 and math.isfinite(self.rate_hz)):
+            out.append(f"rate_hz must be a positive number, got {self.rate_hz!r}")
+        if not 0 <= self.dropout < 1:
+            out.append(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if not self.cameras or not self.tasks:
+            out.append("cameras and tasks must not be empty")
+        if len(self.state_mean) != self.state_dim or len(self.state_std) != self.state_dim:
+            out.append(f"state_mean and state_std need {self.state_dim} values each, got "
+                       f"{len(self.state_mean)} and {len(self.state_std)}")
+        elif min(self.state_std) <= 0:
+            out.append("state_std must be positive")
+        if not self.ref_progress_steps > 0:
+            out.append(f"ref_progress_steps must be positive, got {self.ref_progress_steps!r}")
+        if not 0 <= self.regress_fraction <= 1:
+            out.append(f"regress_fraction must be in [0, 1], got {self.regress_fraction!r}")
+        return out
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -39,6 +96,6 @@ class ModelConfig:
         known = {f.name: f for f in fields(cls)}
         unknown = set(data) - set(known)
         if unknown:
-            raise ValueError(f"unknown config fields {sorted(unknown)}")
+            raise ConfigError(f"unknown config fields {sorted(unknown)}")
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**kwargs)

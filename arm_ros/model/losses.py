@@ -26,12 +26,22 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, a
 
 def arm_loss(interval_logits: torch.Tensor, interval_target: torch.Tensor, completion_logits: torch.Tensor,
              completion_target: torch.Tensor, completion_mask: torch.Tensor, lambda_int: float = 1.0,
-             lambda_succ: float = 1.0, gamma: float = 2.0, alpha: float = 2.0) -> tuple[torch.Tensor, dict]:
-    """Interval targets are class indices (0 regress, 1 stagnant, 2 progress) or IGNORE."""
-    if (interval_target != IGNORE).any():
-        ce = F.cross_entropy(interval_logits.reshape(-1, 3), interval_target.reshape(-1), ignore_index=IGNORE)
+             lambda_succ: float = 1.0, gamma: float = 2.0, alpha: float = 2.0,
+             interval_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """Interval targets are class indices (0 regress, 1 stagnant, 2 progress) or IGNORE.
+
+    `completion_mask` weights each completion target and `interval_weight` (same shape as
+    `interval_target`, default 1) each interval target: both losses are weighted means, so
+    pseudo-labels can count less than a person's labels.
+    """
+    labelled = interval_target != IGNORE
+    weight = labelled.float() if interval_weight is None else interval_weight * labelled
+    if weight.sum() > 0:
+        per = F.cross_entropy(interval_logits.reshape(-1, 3), interval_target.reshape(-1), ignore_index=IGNORE,
+                              reduction="none")
+        ce = (per * weight.reshape(-1)).sum() / weight.sum()
     else:
         ce = interval_logits.sum() * 0
     focal = focal_loss(completion_logits, completion_target, gamma, alpha, completion_mask)
     total = lambda_int * ce + lambda_succ * focal
-    return total, {"ce": float(ce), "focal": float(focal)}
+    return total, {"ce": float(ce.detach()), "focal": float(focal.detach())}

@@ -15,11 +15,11 @@ import rclpy
 from arm_ros_msgs.msg import ArmReward
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import DEFAULT_PRESET, load_preset
-from arm_ros.core.resources import resolve_model
+from arm_ros.core.resources import resolve_model, user_cache_dir
+from arm_ros.nodes.params import Param, declare
 from arm_ros.nodes.ros_env import configure_dds
 from arm_ros.nodes.ros_msgs import to_ros_reward
 from arm_ros.pipeline.annotate import (
@@ -31,25 +31,30 @@ from arm_ros.pipeline.annotate import (
 from arm_ros.pipeline.engine import Engine
 
 
+PARAMS = [
+    Param("paths", [], "bag directories, .mcap files or folders of them, to annotate"),
+    Param("out", "annotations", "output directory"),
+    Param("model_path", "", "checkpoint directory; empty = the bundled model"),
+    Param("preset", DEFAULT_PRESET, "topic preset: a name in config/presets/ or a YAML file"),
+    Param("mode", "mimo", "mimo (the paper's parallel windows) | causal (the live node's sliding window)"),
+    Param("horizon", 32, "AW-BC action horizon H, in control frames", 1, 1_000_000),
+    Param("rule", "awbc", "sample-weight rule: awbc | rabc"),
+    Param("publish", False, "publish each episode's ArmReward stream on ~/reward"),
+    Param("cache_dir", str(user_cache_dir()), "decoded-step cache directory"),
+    Param("threads", 0, "torch CPU threads; 0 = torch's default", 0, 1024),
+    Param("publish_wait_s", 5.0, "s; how long to wait for a subscriber before publishing", 0.0, 3600.0),
+]
+
+
 class BagAnnotator(Node):
     def __init__(self) -> None:
         super().__init__("bag_annotator")
-        self.declare_parameter("paths", Parameter.Type.STRING_ARRAY)
-        self.declare_parameter("out", "annotations")
-        self.declare_parameter("model_path", "")
-        self.declare_parameter("preset", DEFAULT_PRESET)
-        self.declare_parameter("mode", "mimo")
-        self.declare_parameter("horizon", 32)
-        self.declare_parameter("rule", "awbc")
-        self.declare_parameter("publish", False)
-        self.declare_parameter("cache_dir", ".cache/arm_steps")
-        self.declare_parameter("threads", 0)
-        self.declare_parameter("publish_wait_s", 5.0)  # how long to wait for a subscriber before publishing
+        self.values = declare(self, PARAMS)
         self.publisher = self.create_publisher(ArmReward, "~/reward", 100)
         self.published = 0
 
     def param(self, name: str):
-        return self.get_parameter(name).value
+        return self.values[name]
 
     def run(self) -> int:
         paths = self.param("paths")

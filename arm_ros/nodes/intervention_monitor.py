@@ -36,27 +36,42 @@ from arm_ros.core.intervention import (
     MonitorConfig,
 )
 from arm_ros.core.presets import DEFAULT_PRESET, load_preset
-from arm_ros.core.time import NS
+from arm_ros.core.time import NS, stamp_ns
 from arm_ros.io.fragments import LOG_SCHEMA
 from arm_ros.io.tables import write_table
+from arm_ros.nodes.params import Param, declare, help_text
 from arm_ros.nodes.spin import spin_node
 
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * NS + stamp.nanosec
+_RULES = MonitorConfig()  # the rules' defaults, kept in one place (core.intervention)
+PARAMS = [
+    Param("reward_topic", "/reward_node/reward", "ArmReward topic to watch"),
+    Param("preset", DEFAULT_PRESET, "topic preset, for the leader arms: a name in config/presets/ or a YAML file"),
+    Param("takeover_source", "flag", "how a human takeover shows: flag (teleop_topic) | leader (arm motion) | both"),
+    Param("teleop_topic", "/teleop_active", "std_msgs/Bool topic, true while a human teleoperates"),
+    Param("leader_threshold", 0.05, "rad; leader-arm motion above this within leader_window_s starts a takeover",
+          0.0, 10.0),
+    Param("leader_window_s", 0.5, "s; the window leader_threshold is measured over", 0.01, 60.0),
+    Param("takeover_end_s", 1.0, "s; a leader takeover ends after this long without motion", 0.01, 600.0),
+    Param("log_path", "interventions_log.parquet", "intervention log (Parquet), rewritten as events happen; "
+          "empty = none"),
+    Param("episode", "episode", "episode name written to the log"),
+    Param("regress_k", _RULES.regress_k, "request when at least k of the last n ticks were regressive", 1, 1000),
+    Param("regress_n", _RULES.regress_n, "the n of the k-of-n regression rule, in ticks", 1, 1000),
+    Param("drop_delta", _RULES.drop_delta, "request when progress falls this far below its running maximum",
+          0.0, 1.0),
+    Param("stagnant_s", _RULES.stagnant_s, "s; request after this long without a progressive tick while not "
+          "complete", 0.0, 86400.0),
+    Param("completion_threshold", _RULES.completion_threshold, "completion probability that counts as complete",
+          0.0, 1.0),
+    Param("raise_ticks", _RULES.raise_ticks, "consecutive ticks a rule must hold before a request", 1, 1000),
+    Param("clear_ticks", _RULES.clear_ticks, "consecutive quiet ticks before a request clears", 1, 1000),
+]
 
 
 class InterventionMonitor(Node):
     def __init__(self) -> None:
         super().__init__("intervention_monitor")
-        defaults = MonitorConfig()
-        params = {"reward_topic": "/reward_node/reward", "preset": DEFAULT_PRESET, "takeover_source": "flag",
-                  "teleop_topic": "/teleop_active", "leader_threshold": 0.05, "leader_window_s": 0.5,
-                  "takeover_end_s": 1.0, "log_path": "interventions_log.parquet", "episode": "episode",
-                  **{f.name: getattr(defaults, f.name) for f in fields(MonitorConfig)}}
-        for name, value in params.items():
-            self.declare_parameter(name, value)
-        self.p = {name: self.get_parameter(name).value for name in params}
+        self.p = declare(self, PARAMS)
         if self.p["takeover_source"] not in ("flag", "leader", "both"):
             raise ArmError(f"takeover_source must be flag, leader or both, got {self.p['takeover_source']!r}")
         self.rules = InterventionRules(MonitorConfig(**{f.name: self.p[f.name] for f in fields(MonitorConfig)}))
@@ -159,7 +174,7 @@ class InterventionMonitor(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    spin_node(InterventionMonitor, "intervention_monitor", args)
+    spin_node(InterventionMonitor, "intervention_monitor", args, usage=help_text(__doc__, PARAMS))
 
 
 if __name__ == "__main__":

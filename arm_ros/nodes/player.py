@@ -14,13 +14,16 @@ from pathlib import Path
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 
 from arm_ros.core.errors import BagError
 from arm_ros.core.time import NS
+from arm_ros.io.recording import open_recording
 
 CLOCK_PERIOD_S = 0.01
+# once a subscriber shows here, time for its side of the match to complete: a best-effort reader drops
+# samples from a writer it has not matched yet, and losing a bag's first messages shifts every tick
+MATCH_SETTLE_S = 0.5
 
 
 def message_class(msgtype: str) -> type:
@@ -38,11 +41,7 @@ class BagPlayer(Node):
         if rate <= 0:
             raise BagError(f"rate must be positive, got {rate}")
         self.bag, self.rate, self.topics = Path(bag), rate, topics
-        try:
-            self.reader = Reader(self.bag)
-            self.reader.open()
-        except Exception as exc:  # rosbags raises several types for unreadable bags
-            raise BagError(f"{self.bag}: cannot open bag: {exc}") from None
+        self.reader = open_recording(self.bag)  # split, compressed, metadata-less or damaged: one recording
         self.connections = [c for c in self.reader.connections if not topics or c.topic in topics]
         self.publishers_by_topic = {c.topic: self.create_publisher(message_class(c.msgtype), c.topic, QoSProfile(depth=10))
                                     for c in self.connections}
@@ -58,6 +57,8 @@ class BagPlayer(Node):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not any(p.get_subscription_count() for p in self.publishers_by_topic.values()):
             time.sleep(0.05)
+        if any(p.get_subscription_count() for p in self.publishers_by_topic.values()):
+            time.sleep(MATCH_SETTLE_S)
 
     def play(self) -> int:
         """Publish everything in bag-time order; return the number of messages sent."""
@@ -69,7 +70,8 @@ class BagPlayer(Node):
             due = start_wall + (t_ns - start_bag) / NS / self.rate
             while (wait := due - time.monotonic()) > 0:  # keep /clock moving while we wait
                 time.sleep(min(wait, CLOCK_PERIOD_S))
-                self._publish_clock(start_bag + int((time.monotonic() - start_wall) * self.rate * NS))
+                # never past the next message: a late wake-up must not run the clock ahead of the bag
+                self._publish_clock(min(t_ns, start_bag + int((time.monotonic() - start_wall) * self.rate * NS)))
             self._publish_clock(t_ns)
             self.publishers_by_topic[conn.topic].publish(bytes(raw))
             sent += 1

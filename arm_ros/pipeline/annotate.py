@@ -3,11 +3,14 @@
 Pipeline per bag: causal 1 Hz steps (cached on disk) -> step features -> MIMO windows batched
 across bags (or the causal sliding window the live node uses) -> progress -> outputs. Each bag's
 result is kept in `DIR/.parts/` as soon as it is done, so an interrupted run resumes where it
-stopped; a bag that fails is reported and skipped. Final outputs are written atomically:
+stopped (removed once every bag is done); a bag that fails is reported and skipped. Final outputs
+are written atomically:
 
     progress.parquet       one row per 1 Hz tick
-    awbc_weights.parquet   one row per control frame (the first state topic's messages)
+    awbc_weights.parquet   one row per frame (control messages, or --fps resampled): progress, gain, weight
     sarm_progress.parquet  the same progress in LeRobot's RA-BC schema
+    mapping.json           how each episode's frames map to its bag (pipeline/weights.py)
+    awbc_stats.json        the weight statistics and the episodes they came from
     <episode>.mcap         the ArmReward stream, to view beside the source bag
     <episode>.png, summary.png
 """
@@ -16,7 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Callable, Sequence
+import shutil
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -24,20 +28,21 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
-from arm_ros.core import awbc
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import write_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import RunningProgress, reconstruct
+from arm_ros.core.progress import RunningProgress, anchor_tick, final_state_success, reconstruct_predictions
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io import BagWriter
 from arm_ros.io.discover import bag_fingerprint, bag_name, find_bags
+from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
 from arm_ros.io.typestore import ARM_REWARD, header, stamp, typestore
-from arm_ros.pipeline.cache import EpisodeSteps, read_steps
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.cache import EpisodeSteps, read_encoded
+from arm_ros.pipeline.engine import Engine, window_starts
+from arm_ros.pipeline.weights import FrameSource, write_frame_outputs
 
 log = logging.getLogger("arm_ros.annotate")
 
@@ -47,12 +52,6 @@ PROGRESS_SCHEMA = pa.schema([
     ("episode", pa.string()), ("t_ns", pa.int64()), ("advantage", pa.int8()), ("p_regress", pa.float32()),
     ("p_stagnant", pa.float32()), ("p_progress", pa.float32()), ("completion", pa.float32()),
     ("progress", pa.float32())])
-AWBC_SCHEMA = pa.schema([
-    ("episode", pa.string()), ("frame_index", pa.int64()), ("t_ns", pa.int64()), ("progress", pa.float32()),
-    ("gain", pa.float32()), ("weight", pa.float32())])
-SARM_SCHEMA = pa.schema([
-    ("index", pa.int64()), ("episode_index", pa.int64()), ("frame_index", pa.int64()),
-    ("progress_sparse", pa.float32()), ("progress_dense", pa.float32())])
 
 
 @dataclass
@@ -60,9 +59,13 @@ class AnnotateOptions:
     mode: str = "mimo"
     progress_mode: str = "expected"  # accumulate expected increments or argmax classes
     completion_threshold: float = 0.5
-    horizon: int = 32  # AW-BC action horizon H in control frames
-    rule: str = "awbc"
-    fragment: bool = False  # DAgger fragments: do not assume the bag starts at the task's beginning
+    horizon: int = 32  # action horizon H in frames (RA-BC: LeRobot's chunk_size, the policy's)
+    rule: str = "awbc"  # core/awbc.RULES
+    kappa: float = 0.01  # RA-BC's kappa (LeRobot's rabc_kappa)
+    fps: float | None = None  # frames resampled at this rate (a LeRobot dataset's fps); None: one per message
+    stats_from: Path | None = None  # reuse the weight statistics of an earlier annotation (DIR/awbc_stats.json)
+    dataset_episodes: Path | None = None  # a LeRobot meta/episodes table (or CSV) the frame counts must match
+    fragment: bool = False  # DAgger fragments: start at the sidecar's progress_before, not at the task's beginning
     emit_labels: float | None = None  # confidence threshold for pseudo-labels, None = do not emit
     plots: bool = True
     mcap: bool = True
@@ -83,6 +86,7 @@ class EpisodeAnnotation:
     newest_ns: np.ndarray  # (N,) newest input stamp of each tick (ArmReward header stamp)
     frame_ns: np.ndarray  # control frame stamps
     warnings: list[str] = field(default_factory=list)
+    completion_threshold: float = 0.5  # AnnotateOptions.completion_threshold the annotation was made with
 
     @property
     def advantage(self) -> np.ndarray:
@@ -93,7 +97,8 @@ class EpisodeAnnotation:
 
     @property
     def success(self) -> bool:
-        return bool(np.nanmax(self.completion, initial=0.0) >= 0.5)
+        """The final state is complete (core.progress.final_state_success)."""
+        return final_state_success(self.completion, self.completion_threshold)
 
     def save(self, path: Path) -> None:
         from arm_ros.core.atomic import atomic_path
@@ -101,76 +106,146 @@ class EpisodeAnnotation:
         with atomic_path(path) as tmp, tmp.open("wb") as f:
             np.savez(f, episode=self.episode, tick_ns=self.tick_ns, valid=self.valid, probs=self.probs,
                      completion=self.completion, progress=self.progress, window_start=self.window_start,
-                     newest_ns=self.newest_ns, frame_ns=self.frame_ns, warnings=np.array(self.warnings, dtype=str))
+                     newest_ns=self.newest_ns, frame_ns=self.frame_ns, warnings=np.array(self.warnings, dtype=str),
+                     completion_threshold=self.completion_threshold)
 
     @classmethod
     def load(cls, path: Path) -> EpisodeAnnotation:
         with np.load(path, allow_pickle=False) as z:
             return cls(str(z["episode"]), z["tick_ns"], z["valid"], z["probs"], z["completion"], z["progress"],
-                       z["window_start"], z["newest_ns"], z["frame_ns"], list(z["warnings"]))
+                       z["window_start"], z["newest_ns"], z["frame_ns"], list(z["warnings"]),
+                       float(z["completion_threshold"]) if "completion_threshold" in z else 0.5)
 
 
-def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, opts: AnnotateOptions
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The live node's computation over a recorded episode: one window per valid tick."""
+def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, opts: AnnotateOptions,
+                       start: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The live node's computation over a recorded episode: one window per valid tick, restarted after
+    a gap as the node does (CausalSession's gap rule)."""
     n = len(steps)
     probs = np.full((n, 3), np.nan, np.float32)
     completion = np.full(n, np.nan, np.float32)
     progress = np.zeros(n, np.float32)
-    window_start = np.zeros(n, np.int64)
+    window_start = np.arange(n, dtype=np.int64)
     session = engine.session()
     running = RunningProgress(engine.cfg.ref_progress_steps, engine.cfg.regress_fraction, opts.progress_mode,
-                              opts.completion_threshold)
-    history: list[int] = []
+                              opts.completion_threshold, engine.cfg.anchor_hold)
+    running.value = start  # a fragment starts where the policy left the task (progress_before)
     for t in range(n):
         if steps.valid[t]:
-            p, c = session.push(feats[t], steps.state[t], int(steps.newest_ns[t]))
-            history.append(t)
+            p, c = session.push(feats[t], steps.state[t], int(steps.newest_ns[t]), t)
             if p is not None:
                 probs[t] = p
             completion[t] = c
             running.update(p, c)
-            window_start[t] = history[-len(session.steps)]
+            window_start[t] = session.window_start
         progress[t] = running.value
     return probs, completion, progress, window_start
 
 
-def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSteps]], opts: AnnotateOptions
+def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSteps]], opts: AnnotateOptions,
+                     starts: Sequence[float] | None = None
                      ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    w = engine.cfg.window
     out = []
     raw = engine.mimo([(f, s.state, s.valid) for f, s in batch])
-    for (_, steps), (interval, comp) in zip(batch, raw):
+    for (_, steps), (interval, comp), start in zip(batch, raw, starts or [0.0] * len(batch)):
         n = len(steps)
         probs = np.full((n, 3), np.nan, np.float32)
         probs[1:] = interval
-        clean = np.where(np.isnan(interval).any(1, keepdims=True), [0.0, 1.0, 0.0], interval)
-        progress = reconstruct(clean, np.nan_to_num(comp, nan=0.0), engine.cfg.ref_progress_steps,
-                               engine.cfg.regress_fraction, opts.progress_mode, opts.completion_threshold,
-                               opts.fragment)
-        window_start = np.maximum(0, (np.arange(n) - 1) // (w - 1) * (w - 1))
-        out.append((probs, comp, progress, window_start))
+        progress = reconstruct_predictions(interval, comp, engine.cfg.ref_progress_steps, engine.cfg.regress_fraction,
+                                           opts.progress_mode, opts.completion_threshold, engine.cfg.anchor_hold,
+                                           opts.fragment, start)
+        out.append((probs, comp, progress, window_starts(steps.valid, engine.cfg.window)))
     return out
 
 
-def _part_key(bag: Path, engine: Engine, opts: AnnotateOptions, sampling: Sampling) -> str:
+def _part_key(bag: Path, engine: Engine, opts: AnnotateOptions, sampling: Sampling, start: float = 0.0) -> str:
+    # model_id covers weights, config and CLIP's weights; encoder_id the precision and the encoder it ran
     blob = json.dumps([*bag_fingerprint(bag),
-                       engine.model_id, opts.mode, opts.progress_mode, opts.completion_threshold, opts.fragment,
-                       asdict(sampling)], sort_keys=True)
+                       engine.model_id, engine.encoder_id, opts.mode, opts.progress_mode, opts.completion_threshold, opts.fragment,
+                       asdict(sampling), start], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class BagJob:
+    """One bag still to annotate: the bag, its episode name, the part file that marks it done, and the
+    progress it starts from (a fragment's progress_before; 0 for a whole episode)."""
+
+    bag: Path
+    name: str
+    part: Path
+    start: float = 0.0
+
+
+# (jobs, engine, preset, opts, sampling, cache_dir) -> (job, annotation or error message) per job
+Runner = Callable[[list[BagJob], Engine, Preset, AnnotateOptions, Sampling, "str | Path | None"],
+                  Iterable[tuple[BagJob, "EpisodeAnnotation | str"]]]
+
+
+def annotate_jobs(jobs: Sequence[BagJob], engine: Engine, preset: Preset, opts: AnnotateOptions, sampling: Sampling,
+                  cache_dir: str | Path | None) -> Iterator[tuple[BagJob, EpisodeAnnotation | str]]:
+    """The per-bag work (steps, features, predictions), for the local loop and each Ray worker alike,
+    so both give the same annotation by construction; a bag that fails for its own reasons (an
+    ArmError: corrupt, unmapped, no valid tick) yields its error message instead."""
+    size = opts.batch_bags if opts.mode == "mimo" else 1
+    for k in range(0, len(jobs), size):
+        group = []
+        for job in jobs[k:k + size]:
+            try:
+                steps, feats = read_encoded(job.bag, preset, engine, sampling, cache_dir=cache_dir)
+                if not steps.valid.any():
+                    raise ArmError(f"{job.bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
+                group.append((job, steps, feats))
+            except ArmError as exc:
+                yield job, str(exc)
+        if opts.mode == "mimo":
+            results = mimo_predictions(engine, [(feats, steps) for _, steps, feats in group], opts,
+                                       [job.start for job, _, _ in group])
+        else:
+            results = [causal_predictions(engine, feats, steps, opts, job.start) for job, steps, feats in group]
+        for (job, steps, _), (probs, comp, progress, wstart) in zip(group, results):
+            yield job, EpisodeAnnotation(job.name, steps.tick_ns, steps.valid, probs, comp, progress, wstart,
+                                         steps.newest_ns, steps.frame_ns, steps.warnings, opts.completion_threshold)
+
+
+def _resume(bags: list[Path], names: list[str], parts: Path, engine: Engine, opts: AnnotateOptions,
+            sampling: Sampling) -> tuple[dict[str, EpisodeAnnotation], list[BagJob]]:
+    """The bags finished by an earlier run (their part file exists) and the jobs still to do."""
+    done: dict[str, EpisodeAnnotation] = {}
+    todo = []
+    for bag, name in zip(bags, names):
+        start = _fragment_start(bag) if opts.fragment else 0.0
+        part = parts / f"{name}.{_part_key(bag, engine, opts, sampling, start)}.npz"
+        if part.is_file():
+            done[name] = EpisodeAnnotation.load(part)
+        else:
+            todo.append(BagJob(bag, name, part, start))
+    return done, todo
+
+
+def _fragment_start(bag: Path) -> float:
+    """A fragment's starting progress from its sidecar (`arm cut` writes it); 0, with a warning, without one."""
+    start = fragment_start(bag)
+    if start is None:
+        log.warning("%s: no .fragment.json sidecar with progress_before; the fragment's progress starts at 0", bag)
+    return start or 0.0
 
 
 def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, preset: Preset,
              opts: AnnotateOptions = AnnotateOptions(), *, sampling: Sampling | None = None,
-             cache_dir: str | Path | None = None, on_episode: Callable[[EpisodeAnnotation], None] | None = None
-             ) -> tuple[list[EpisodeAnnotation], dict[str, str]]:
-    """Annotate every bag under `paths` into `out`; returns the annotations and {bag: error} failures."""
+             cache_dir: str | Path | None = None, on_episode: Callable[[EpisodeAnnotation], None] | None = None,
+             runner: Runner | None = None) -> tuple[list[EpisodeAnnotation], dict[str, str]]:
+    """Annotate every bag under `paths` into `out`; returns the annotations and {bag: error} failures.
+
+    `runner` does the per-bag work (default: `annotate_jobs` in this process; `pipeline.distributed`
+    has one for Ray); resuming, part files, failures and the dataset-wide outputs stay here, so every
+    runner writes the same outputs."""
+    runner = runner or annotate_jobs
     if opts.mode not in MODES:
         raise ArmError(f"mode must be one of {MODES}, got {opts.mode!r}")
     sampling = sampling or Sampling(rate_hz=engine.cfg.rate_hz)
     out = Path(out)
-    parts = out / ".parts"
-    parts.mkdir(parents=True, exist_ok=True)
+    parts = out / ".parts"  # created by the first part saved: a run that fails leaves no empty folder
     bags = find_bags(paths)
     if not bags:
         raise ArmError(f"no bags found in {' '.join(map(str, paths))}")
@@ -178,47 +253,44 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     if len(set(names)) != len(names):
         raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
     failures: dict[str, str] = {}
-    done: dict[str, EpisodeAnnotation] = {}
-    todo = []
-    for bag, name in zip(bags, names):
-        part = parts / f"{name}.{_part_key(bag, engine, opts, sampling)}.npz"
-        if part.is_file():
-            done[name] = EpisodeAnnotation.load(part)
-        else:
-            todo.append((bag, name, part))
+    done, todo = _resume(bags, names, parts, engine, opts, sampling)
     bar = tqdm(total=len(bags), initial=len(done), desc="annotating", unit="bag")
-    for k in range(0, len(todo), opts.batch_bags if opts.mode == "mimo" else 1):
-        group = []
-        for bag, name, part in todo[k:k + (opts.batch_bags if opts.mode == "mimo" else 1)]:
-            try:
-                steps = read_steps(bag, preset, engine.cfg.image_size, sampling, cache_dir=cache_dir)
-                if not steps.valid.any():
-                    raise ArmError(f"{bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-                group.append((bag, name, part, steps, engine.encode_cached(steps.images, steps.key, cache_dir)))
-            except ArmError as exc:
-                failures[str(bag)] = str(exc)
-                log.error("%s", exc)
-                bar.update(1)
-        if opts.mode == "mimo":
-            results = mimo_predictions(engine, [(g[4], g[3]) for g in group], opts)
+    samples = 0
+    for job, result in _logging_above(bar, runner(todo, engine, preset, opts, sampling, cache_dir)):
+        if isinstance(result, str):
+            failures[str(job.bag)] = result  # reported once, by the caller, after the bar
         else:
-            results = [causal_predictions(engine, g[4], g[3], opts) for g in group]
-        for (bag, name, part, steps, _), (probs, comp, progress, wstart) in zip(group, results):
-            ann = EpisodeAnnotation(name, steps.tick_ns, steps.valid, probs, comp, progress, wstart,
-                                    steps.newest_ns, steps.frame_ns, steps.warnings)
-            ann.save(part)
-            done[name] = ann
-            bar.update(1)
+            result.save(job.part)
+            done[job.name] = result
+            samples += int(result.valid.sum())
             if on_episode:
-                on_episode(ann)
+                on_episode(result)
+        bar.update(1)
+        bar.set_postfix_str(f"{samples} samples, {samples / max(bar.format_dict['elapsed'], 1e-3):.1f} samples/s")
     bar.close()
     annotations = [done[n] for n in names if n in done]
     if annotations:
-        write_outputs(annotations, out, engine, opts)
+        sources = {name: FrameSource(str(bag), preset.state[0].topic, sampling.stamp_source)
+                   for bag, name in zip(bags, names)}
+        write_outputs(annotations, out, engine, opts, sources)
+        if not failures:
+            shutil.rmtree(parts, ignore_errors=True)  # all done: nothing to resume (kept for a rerun otherwise)
     return annotations, failures
 
 
-def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engine, opts: AnnotateOptions) -> None:
+def _logging_above(bar: tqdm, results: Iterable) -> Iterator:
+    """`results`, with log records (a bag's warnings) printed above the progress bar, not glued to it."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    with logging_redirect_tqdm(tqdm_class=type(bar)):
+        yield from results
+
+
+def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engine, opts: AnnotateOptions,
+                  sources: dict[str, FrameSource] | None = None) -> None:
+    """Every output of the annotated set; the per-frame tables come first, since their checks
+    (--dataset-episodes, --stats-from) refuse a mismatch before anything is written."""
+    weights = write_frame_outputs(annotations, out, opts, engine.model_path, engine.model_id, sources or {})
     ticks = {k: [] for k in PROGRESS_SCHEMA.names}
     for a in annotations:
         n = len(a.tick_ns)
@@ -231,31 +303,6 @@ def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engin
         ticks["progress"] += a.progress.tolist()
     write_table(out / "progress.parquet", ticks, PROGRESS_SCHEMA)
 
-    frame_progress = [awbc.frame_progress(a.tick_ns[a.valid], a.progress[a.valid], a.frame_ns) for a in annotations]
-    l_mean = float(np.mean([len(a.frame_ns) for a in annotations]))
-    all_gains = [awbc.gains(p, opts.horizon, l_mean) for p in frame_progress]
-    flat = np.concatenate(all_gains)
-    weights = awbc.weights(flat, opts.rule)  # the statistical clamp over the whole annotated set
-    rows = {k: [] for k in AWBC_SCHEMA.names}
-    sarm = {k: [] for k in SARM_SCHEMA.names}
-    offset = 0
-    for e, (a, p, g) in enumerate(zip(annotations, frame_progress, all_gains)):
-        n = len(p)
-        rows["episode"] += [a.episode] * n
-        rows["frame_index"] += list(range(n))
-        rows["t_ns"] += a.frame_ns.tolist()
-        rows["progress"] += p.tolist()
-        rows["gain"] += g.tolist()
-        rows["weight"] += weights[offset:offset + n].tolist()
-        sarm["index"] += list(range(offset, offset + n))
-        sarm["episode_index"] += [e] * n
-        sarm["frame_index"] += list(range(n))
-        sarm["progress_sparse"] += p.tolist()
-        sarm["progress_dense"] += p.tolist()
-        offset += n
-    write_table(out / "awbc_weights.parquet", rows, AWBC_SCHEMA)
-    write_table(out / "sarm_progress.parquet", sarm, SARM_SCHEMA)
-
     for a in annotations:
         if opts.mcap:
             write_reward_mcap(out / f"{a.episode}.mcap", a, engine.model_id)
@@ -264,7 +311,8 @@ def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engin
             episode_plot(out / f"{a.episode}.png", a.episode, t_s, a.progress, np.nan_to_num(a.completion),
                          a.advantage, a.valid)
         if opts.emit_labels is not None:
-            emit_pseudo_labels(out / "labels" / f"{a.episode}.labels.json", a, opts.emit_labels)
+            emit_pseudo_labels(out / "labels" / f"{a.episode}.labels.json", a, opts.emit_labels,
+                               engine.cfg.anchor_hold)
     if opts.plots:
         summary_plot(out / "summary.png", [(a.episode, a.progress, a.success) for a in annotations], weights)
 
@@ -289,9 +337,17 @@ def write_reward_mcap(path: Path, a: EpisodeAnnotation, model_id: str) -> None:
             writer.write(REWARD_TOPIC, t_ns, msg)
 
 
-def emit_pseudo_labels(path: Path, a: EpisodeAnnotation, confidence: float) -> Path:
-    """Labels in the training format where the model is confident (>= confidence), null elsewhere."""
+def emit_pseudo_labels(path: Path, a: EpisodeAnnotation, confidence: float, hold: int) -> Path:
+    """Labels in the training format (`arm train --labels` reads them): the tri-state where the model
+    is confident (>= confidence), null elsewhere, with each interval's probability; success by the
+    final-state rule, and a completion target that, as for a person's labels, holds from the anchor
+    (`core.progress.anchor_tick`) to the end in successful episodes."""
     probs = a.probs[1:]
-    labels = [None if np.isnan(p).any() or p.max() < confidence else int(p.argmax()) - 1 for p in probs]
-    completion = (np.nan_to_num(a.completion) >= 0.5).astype(int)
-    return write_labels(path, a.episode, a.tick_ns, labels, a.success, "pseudo", completion=completion)
+    known = ~np.isnan(probs).any(1)
+    labels = [int(p.argmax()) - 1 if ok and p.max() >= confidence else None for p, ok in zip(probs, known)]
+    completion = np.zeros(len(a.tick_ns), int)
+    anchor = anchor_tick(a.completion, a.completion_threshold, hold)
+    if a.success and anchor is not None:
+        completion[anchor:] = 1
+    return write_labels(path, a.episode, a.tick_ns, labels, a.success, "pseudo", completion=completion,
+                        confidence=np.where(known, np.nan_to_num(probs).max(1), np.nan))

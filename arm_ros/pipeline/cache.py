@@ -8,16 +8,25 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from arm_ros.core.atomic import atomic_path
 from arm_ros.core.presets import CAMERAS, Preset
-from arm_ros.core.sampling import Sampling
+from arm_ros.core.sampling import Sampling, Tick
 from arm_ros.io import EpisodeReader
 from arm_ros.io.discover import bag_fingerprint
+
+if TYPE_CHECKING:
+    from arm_ros.pipeline.engine import Engine
+
+STREAM_CHUNK = 8  # steps the decode thread hands the encoder at a time (24 frames of 3 cameras)
 
 
 @dataclass
@@ -41,31 +50,37 @@ def _cache_key(bag: Path, preset: Preset, params: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def steps_key(bag: str | Path, preset: Preset, image_size: tuple[int, int], sampling: Sampling) -> str:
+    """The cache key of a bag's steps (EpisodeSteps.key), known before anything is decoded."""
+    # v: the reader's version; bumped when it reads the same files differently (v3: split recordings as one)
+    params = {"image_size": list(image_size), **asdict(sampling), "v": 3}
+    return _cache_key(Path(bag), preset, params)
+
+
 def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], sampling: Sampling = Sampling(), *,
-               cache_dir: str | Path | None = None) -> EpisodeSteps:
+               cache_dir: str | Path | None = None, on_chunk: Callable[[np.ndarray], None] | None = None,
+               chunk: int = 64) -> EpisodeSteps:
+    """The bag's steps. With `on_chunk`, the images of each `chunk` consecutive steps are handed to it
+    (on this thread) as soon as they are decoded, while a decode thread reads and decodes the next
+    ones: an encoder given as `on_chunk` overlaps the decoding. Cached steps are handed over too."""
     bag = Path(bag)
-    params = {"image_size": list(image_size), **asdict(sampling), "v": 2}
-    key = _cache_key(bag, preset, params)
+    key = steps_key(bag, preset, image_size, sampling)
     cache = None
     if cache_dir is not None:
         cache = Path(cache_dir) / f"{bag.name}-{key}.npz"
         if cache.is_file():
             with np.load(cache, allow_pickle=False) as z:
-                return EpisodeSteps(str(z["name"]), z["tick_ns"], z["valid"], z["images"], z["state"],
-                                    z["newest_ns"], z["frame_ns"], list(z["warnings"]), key)
+                steps = EpisodeSteps(str(z["name"]), z["tick_ns"], z["valid"], z["images"], z["state"],
+                                     z["newest_ns"], z["frame_ns"], list(z["warnings"]), key)
+            for k in range(0, len(steps), chunk) if on_chunk else ():
+                on_chunk(steps.images[k:k + chunk])
+            return steps
     w, h = image_size
     with EpisodeReader(bag, preset, sampling, image_size=(w, h)) as reader:
-        ticks = list(reader.ticks())
+        ticks, images, state = _collect(reader, len(CAMERAS), (h, w), on_chunk, chunk)
         frame_ns = reader.stream_stamps_ns(preset.state[0].topic)
         warnings = list(reader.warnings)
         name = reader.name
-    n = len(ticks)
-    images = np.zeros((n, len(CAMERAS), h, w, 3), np.uint8)
-    state = np.zeros((n, 14), np.float32)
-    for i, tick in enumerate(ticks):
-        if tick.valid:
-            images[i] = np.stack([tick.images[c] for c in CAMERAS])
-            state[i] = tick.state
     steps = EpisodeSteps(name, np.array([t.t_ns for t in ticks], np.int64), np.array([t.valid for t in ticks]),
                          images, state, np.array([t.newest_stamp_ns for t in ticks], np.int64), frame_ns,
                          warnings, key)
@@ -76,3 +91,84 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], sam
                          state=steps.state, newest_ns=steps.newest_ns, frame_ns=steps.frame_ns,
                          warnings=np.array(warnings, dtype=str))
     return steps
+
+
+def read_encoded(bag: str | Path, preset: Preset, engine: Engine, sampling: Sampling, *,
+                 cache_dir: str | Path | None = None) -> tuple[EpisodeSteps, np.ndarray]:
+    """read_steps + Engine.encode_cached in one pass: unless the features are cached, the engine
+    encodes each chunk of steps as soon as it is decoded while the decode thread works on the next,
+    so decoding hides behind the encoder instead of adding to it. Chunks are small, so the encoder
+    starts early (but a torch.compile'd encoder, which pads every batch, gets full batches)."""
+    from arm_ros.pipeline.engine import ENCODE_BATCH
+
+    size = tuple(engine.cfg.image_size)
+    key = steps_key(bag, preset, size, sampling)
+    cached = engine.cached_features(key, cache_dir)
+    parts: list[np.ndarray] = []
+    chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
+    steps = read_steps(bag, preset, size, sampling, cache_dir=cache_dir, chunk=chunk,
+                       on_chunk=None if cached is not None else lambda images: parts.append(engine.encode(images)))
+    if cached is not None:
+        return steps, cached
+    feats = np.concatenate(parts) if parts else engine.encode(steps.images)
+    engine.store_features(feats, key, cache_dir)
+    return steps, feats
+
+
+def _collect(reader: EpisodeReader, cameras: int, hw: tuple[int, int], on_chunk: Callable[[np.ndarray], None] | None,
+             chunk: int) -> tuple[list[Tick], np.ndarray, np.ndarray]:
+    """The reader's ticks with their images (N, cameras, H, W, 3) and states (N, 14), zeros where invalid;
+    each full chunk of images (and the last, partial one) goes to `on_chunk` as soon as it is complete."""
+    n = len(reader.tick_times())
+    images = np.zeros((n, cameras, *hw, 3), np.uint8)
+    state = np.zeros((n, 14), np.float32)
+    ticks: list[Tick] = []
+    for i, tick in enumerate(_decoded_ahead(reader.ticks()) if on_chunk else reader.ticks()):
+        ticks.append(tick)
+        if tick.valid:
+            images[i] = np.stack([tick.images[c] for c in CAMERAS])
+            state[i] = tick.state
+        if on_chunk and (i + 1) % chunk == 0:
+            on_chunk(images[i + 1 - chunk:i + 1])
+    n = len(ticks)  # fewer than planned when a damaged tail ends the episode
+    if on_chunk and n % chunk:
+        on_chunk(images[n - n % chunk:n])
+    return ticks, images[:n], state[:n]
+
+
+_DONE = object()
+
+
+def _decoded_ahead(ticks: Iterator[Tick], depth: int = 128) -> Iterator[Tick]:
+    """`ticks`, produced by a decode thread that runs up to `depth` ticks ahead of the consumer; an
+    error in the thread is raised here, and a consumer that stops early stops the thread."""
+    out: queue.Queue = queue.Queue(depth)
+    stop = threading.Event()
+
+    def put(item: object) -> bool:
+        """Queue `item` unless the consumer has gone; False once it has."""
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def produce() -> None:
+        try:
+            if all(put(tick) for tick in ticks):
+                put(_DONE)
+        except Exception as exc:  # handed to the consumer, which raises it
+            put(exc)
+
+    thread = threading.Thread(target=produce, name="arm-decode", daemon=True)
+    thread.start()
+    try:
+        while (item := out.get()) is not _DONE:
+            if isinstance(item, Exception):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()

@@ -1,17 +1,24 @@
 """`arm eval`: ARM against ground truth on held-out episodes (and the stage baseline beside it).
 
-Metrics: progress MSE vs ground truth over all ticks; tri-state accuracy and per-class F1 over
-labelled intervals; success identification on successful (SE) and failed (FE) episodes, an episode
-being called successful when its completion probability reaches the threshold; throughput.
+Metrics: progress MSE vs ground truth over all valid ticks (where the labels carry progress);
+progress MSE vs the labels' own progress (the tri-state labels and their completion target put
+through the reconstruction, `core.progress.label_progress`, with the model's reference step count
+and regress fraction: what the labels say, without the sim); tri-state accuracy and per-class F1
+over labelled intervals; success identification on successful (SE) and failed (FE) episodes, an
+episode being called successful when the completion probability of its final state reaches the
+threshold (`core.progress.final_state_success`); throughput.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from arm_ros.core.progress import reconstruct
+from arm_ros.core.labels import completion_from_labels
+from arm_ros.core.progress import final_state_success, label_progress, reconstruct_predictions
+from arm_ros.model.config import ModelConfig
 from arm_ros.pipeline.engine import Engine
 from arm_ros.training.dataset import Episode
 
@@ -23,25 +30,25 @@ class EpisodePrediction:
     probs: np.ndarray  # (N-1, 3)
     completion: np.ndarray  # (N,)
     progress: np.ndarray  # (N,)
+    threshold: float = 0.5  # completion probability that counts as complete
 
     @property
     def success(self) -> bool:
-        return bool(np.nanmax(self.completion, initial=0.0) >= 0.5)
+        return final_state_success(self.completion, self.threshold)
 
 
-def predict(engine: Engine, episodes: list[Episode], mode: str = "expected") -> tuple[list[EpisodePrediction], float]:
+def predict(engine: Engine, episodes: list[Episode], mode: str = "expected", threshold: float = 0.5,
+            cache_dir: str | Path | None = None) -> tuple[list[EpisodePrediction], float]:
     """MIMO predictions and reconstructed progress; returns them and steps per second (encode + aggregate)."""
     t0 = time.perf_counter()
-    feats = [engine.encode(e.steps.images) for e in episodes]
+    feats = [engine.encode_cached(e.steps.images, e.steps.key, cache_dir) for e in episodes]
     raw = engine.mimo([(f, e.steps.state, e.steps.valid) for f, e in zip(feats, episodes)])
     seconds = time.perf_counter() - t0
     cfg = engine.cfg
-    preds = []
-    for probs, comp in raw:
-        clean = np.nan_to_num(probs, nan=0.0)
-        clean[np.isnan(probs).any(1)] = (0, 1, 0)  # unknown intervals count as stagnant
-        progress = reconstruct(clean, np.nan_to_num(comp, nan=0.0), cfg.ref_progress_steps, cfg.regress_fraction, mode)
-        preds.append(EpisodePrediction(probs, comp, progress))
+    preds = [EpisodePrediction(probs, comp, reconstruct_predictions(probs, comp, cfg.ref_progress_steps,
+                                                                    cfg.regress_fraction, mode, threshold,
+                                                                    cfg.anchor_hold), threshold)
+             for probs, comp in raw]
     n_steps = sum(len(e.steps) for e in episodes)
     return preds, n_steps / seconds
 
@@ -56,27 +63,48 @@ def f1_scores(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
     return out
 
 
-def metrics(episodes: list[Episode], preds: list[EpisodePrediction], progress_of=lambda p: p.progress) -> dict:
-    sq, y_true, y_pred = [], [], []
+def _mse(errors: list[np.ndarray]) -> float:
+    return float(np.concatenate(errors).mean()) if errors else float("nan")
+
+
+def episode_errors(e: Episode, p: EpisodePrediction, cfg: ModelConfig | None) -> dict:
+    """One episode's squared progress errors (vs ground truth, vs the labels' own progress) and its
+    labelled intervals' true and predicted classes."""
+    ok = e.steps.valid
+    out = {"sq": None, "sq_labels": None}
+    if e.labels.progress is not None:
+        out["sq"] = (p.progress[ok] - e.labels.progress[ok]) ** 2
+    if cfg is not None:
+        completion = completion_from_labels(e.labels.labels, e.labels.success)
+        own = label_progress(e.labels.labels, completion, cfg.ref_progress_steps, cfg.regress_fraction)
+        out["sq_labels"] = (p.progress[ok] - own[ok]) ** 2
+    t = e.interval_target
+    mask = (t >= 0) & ~np.isnan(p.probs).any(1)
+    return {**out, "y_true": t[mask], "y_pred": p.probs[mask].argmax(1)}
+
+
+def metrics(episodes: list[Episode], preds: list[EpisodePrediction], cfg: ModelConfig | None = None) -> dict:
+    """Dataset metrics, and per episode the same (`per_episode`); `cfg` (the model's) gives the
+    statistics for the labels' own progress."""
+    errs = [episode_errors(e, p, cfg) for e, p in zip(episodes, preds)]
     se = [p.success for e, p in zip(episodes, preds) if e.labels.success]
     fe = [not p.success for e, p in zip(episodes, preds) if not e.labels.success]
-    for e, p in zip(episodes, preds):
-        gt = e.labels.progress
-        if gt is not None:
-            ok = e.steps.valid
-            sq.append((progress_of(p)[ok] - gt[ok]) ** 2)
-        t = e.interval_target
-        mask = (t >= 0) & ~np.isnan(p.probs).any(1)
-        y_true.append(t[mask])
-        y_pred.append(p.probs[mask].argmax(1))
-    y_true, y_pred = np.concatenate(y_true), np.concatenate(y_pred)
+    y_true = np.concatenate([r["y_true"] for r in errs])
+    y_pred = np.concatenate([r["y_pred"] for r in errs])
+    per_episode = [{"episode": e.labels.episode, "success": e.labels.success, "predicted_success": p.success,
+                    "progress_mse": _mse([r["sq"]] if r["sq"] is not None else []),
+                    "progress_mse_labels": _mse([r["sq_labels"]] if r["sq_labels"] is not None else []),
+                    "tri_state_accuracy": float((r["y_true"] == r["y_pred"]).mean()) if len(r["y_true"]) else
+                    float("nan")} for e, p, r in zip(episodes, preds, errs)]
     return {
         "episodes": len(episodes),
-        "progress_mse": float(np.concatenate(sq).mean()) if sq else float("nan"),
+        "progress_mse": _mse([r["sq"] for r in errs if r["sq"] is not None]),
+        "progress_mse_labels": _mse([r["sq_labels"] for r in errs if r["sq_labels"] is not None]),
         "tri_state_accuracy": float((y_true == y_pred).mean()) if len(y_true) else float("nan"),
         "f1": f1_scores(y_true, y_pred),
         "success_id_SE": float(np.mean(se)) if se else float("nan"),
         "success_id_FE": float(np.mean(fe)) if fe else float("nan"),
         "n_successful": len(se),
         "n_failed": len(fe),
+        "per_episode": per_episode,
     }

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from arm_ros.core.atomic import atomic_path
-from arm_ros.core.labels import LABELS_FORMAT
+from arm_ros.core.labels import LABELS_FORMAT, labels_from_progress
 from arm_ros.core.time import NS
 
 JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper",
@@ -36,9 +36,10 @@ class EpisodeSpec:
     height: int = 480
     image_format: str = "jpeg"  # "jpeg" (CompressedImage) or "raw" (rgb8 Image)
     jpeg_quality: int = 85
+    rig: str = "default"  # camera placement, a key of arm_ros.sim.scene.RIGS
 
 
-def _make_env():
+def _make_env(rig: str = "default"):
     from dm_control import mujoco
     from dm_control.rl import control
     from gym_aloha.constants import DT
@@ -52,39 +53,22 @@ def _make_env():
         def get_observation(self, physics):
             return {"qpos": self.get_qpos(physics)}
 
-    physics = mujoco.Physics.from_xml_path(str(model_path()))
+    physics = mujoco.Physics.from_xml_path(str(model_path(rig)))
     env = control.Environment(physics, RecordingTask(), float("inf"), control_timestep=DT,
                               n_sub_steps=None, flat_observation=False)
     return env, DT
 
 
-def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
-    """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
-    from gym_aloha.tasks.sim import BOX_POSE
-    from gym_aloha.utils import sample_box_pose
+def _timelines(variant: str, slowdown: float, rng: np.random.RandomState, ik, qpos0: np.ndarray):
+    """Both arms' scripted timelines and their starting commands (grip-site pose, gripper)."""
     from scipy.spatial.transform import Rotation
 
-    from arm_ros.core.presets import load_preset
-    from arm_ros.io.writer import BagWriter, compressed_msg, image_msg, joint_state_msg
     from arm_ros.sim import script
-    from arm_ros.sim.ik import ARM_QPOS, ArmIK
-    from arm_ros.sim.scene import CAMERAS
-    from arm_ros.sim.truth import contact_flags, dense_progress, interval_labels
 
-    out_dir = Path(out_dir)
-    preset = load_preset("trossen_aloha")
-    env, dt = _make_env()
-    BOX_POSE[0] = sample_box_pose(spec.seed)
-    env.reset()
-    physics = env.physics
-    rng = np.random.RandomState(spec.seed)
-    ik = ArmIK(physics.model.ptr)
-
-    qpos0 = physics.data.qpos.copy()
     poses = [ik.site_pose(qpos0, arm) for arm in (0, 1)]
     side = {0: Rotation.from_matrix(poses[0][1]), 1: Rotation.from_matrix(poses[1][1])}
     pick = side[1] * Rotation.from_euler("y", 60, degrees=True)  # right gripper tilted down to pick
-    right_segments, left_segments = script.build(spec.variant, rng, spec.slowdown)
+    right_segments, left_segments = script.build(variant, rng, slowdown)
     # the left gripper turns its fingers vertical so they pinch the cube's top and bottom faces,
     # clear of the right gripper's fingers on its sides
     handover = side[0] * Rotation.from_euler("x", 90, degrees=True)
@@ -94,14 +78,91 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
             "pick_aligned": lambda s: Rotation.from_euler("z", s["cube_yaw"]) * pick}),
         0: script.ArmTimeline(left_segments, {"side": lambda s: handover}),
     }
-    commands = {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}
-    duration = max(t.end_t for t in timelines.values())
-    n_steps = int(round(duration / dt))
-    next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
+    return timelines, {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}
 
+
+def _write_joints(writer, preset, env, qpos: np.ndarray, t_ns: int) -> None:
+    """Both follower arms' JointState (6 joints, gripper, two finger joints) at t_ns."""
+    from arm_ros.io.writer import joint_state_msg
+    from arm_ros.sim.ik import ARM_QPOS
+
+    obs_qpos = env.task.get_qpos(env.physics)
+    for arm, src in enumerate(preset.state):
+        a = slice(0, 7) if arm == 0 else slice(7, 14)
+        fingers = qpos[ARM_QPOS[arm].stop:ARM_QPOS[arm].stop + 2]
+        writer.write(src.topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES, [*obs_qpos[a], *fingers]))
+
+
+def _write_frames(writer, preset, physics, spec: EpisodeSpec, t_ns: int) -> None:
+    """One frame of each camera, rendered now, as JPEG CompressedImage or rgb8 Image."""
+    from arm_ros.io.writer import compressed_msg, image_msg
+    from arm_ros.sim.scene import CAMERAS
+
+    for cam, cam_name in CAMERAS.items():
+        rgb = physics.render(spec.height, spec.width, camera_id=cam_name)
+        base = preset.cameras[cam]
+        if spec.image_format == "jpeg":
+            writer.write(f"{base}/compressed", t_ns, compressed_msg(t_ns, rgb, "jpeg", spec.jpeg_quality))
+        else:
+            writer.write(base, t_ns, image_msg(t_ns, rgb, "rgb8"))
+
+
+def _action(timelines: dict, commands: dict, ik, qpos: np.ndarray, state: dict, t: float) -> np.ndarray:
+    """The joint-space action at time t: each arm's timeline target through the IK (updates `commands`)."""
+    from arm_ros.sim.ik import ARM_QPOS
+
+    action = np.zeros(14)
+    for arm in (0, 1):
+        pos, rot, g = timelines[arm].command(t, state, *commands[arm])
+        commands[arm] = (pos, rot, g)
+        q = ik.solve(qpos, arm, pos, rot.as_matrix())
+        qpos[ARM_QPOS[arm]] = q
+        action[7 * arm: 7 * arm + 6] = q
+        action[7 * arm + 6] = g
+    return action
+
+
+def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float) -> dict:
+    """The truth sidecar: a labels file (tick_ns, labels, progress, success) plus the sim's details."""
+    tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
+    ticks = progress[tick_steps]
+    return {
+        "format": LABELS_FORMAT,
+        "episode": spec.name,
+        "source": "sim",
+        "tick_ns": [START_NS + round(s * dt * NS) for s in tick_steps],
+        "labels": labels_from_progress(ticks).tolist(),
+        "progress": ticks.round(4).tolist(),
+        "success": bool(progress[-1] >= 1.0),
+        "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt,
+                "dense_progress": progress.round(4).tolist()},
+    }
+
+
+def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
+    """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
+    from gym_aloha.tasks.sim import BOX_POSE
+    from gym_aloha.utils import sample_box_pose
+
+    from arm_ros.core.presets import load_preset
+    from arm_ros.io.writer import BagWriter
+    from arm_ros.sim import script
+    from arm_ros.sim.ik import ArmIK
+    from arm_ros.sim.truth import contact_flags, dense_progress
+
+    out_dir = Path(out_dir)
+    preset = load_preset("trossen_aloha")
+    env, dt = _make_env(spec.rig)
+    BOX_POSE[0] = sample_box_pose(spec.seed)
+    env.reset()
+    physics = env.physics
+    ik = ArmIK(physics.model.ptr)
+    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
+                                     physics.data.qpos.copy())
+    n_steps = int(round(max(t.end_t for t in timelines.values()) / dt))
+    next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
     flags, cube, grip = [], [], []
-    bag_path = out_dir / spec.name
-    with BagWriter(bag_path, "mcap") as writer:
+    with BagWriter(out_dir / spec.name, "mcap") as writer:
         for step in range(n_steps + 1):
             t_ns = START_NS + round(step * dt * NS)
             qpos = physics.data.qpos.copy()
@@ -111,47 +172,14 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
             flags.append(contact_flags(physics))
             cube.append(state["cube"])
             grip.append(ik.site_pose(qpos, 1)[0])
-            obs_qpos = env.task.get_qpos(physics)
-            for arm, src in enumerate(preset.state):
-                a = slice(0, 7) if arm == 0 else slice(7, 14)
-                fingers = qpos[ARM_QPOS[arm].stop:ARM_QPOS[arm].stop + 2]
-                writer.write(src.topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES, [*obs_qpos[a], *fingers]))
+            _write_joints(writer, preset, env, qpos, t_ns)
             if step * dt >= next_frame_s - 1e-9:
                 next_frame_s += 1 / spec.camera_hz
-                for cam, cam_name in CAMERAS.items():
-                    rgb = physics.render(spec.height, spec.width, camera_id=cam_name)
-                    base = preset.cameras[cam]
-                    if spec.image_format == "jpeg":
-                        writer.write(f"{base}/compressed", t_ns, compressed_msg(t_ns, rgb, "jpeg", spec.jpeg_quality))
-                    else:
-                        writer.write(base, t_ns, image_msg(t_ns, rgb, "rgb8"))
+                _write_frames(writer, preset, physics, spec, t_ns)
             if step == n_steps:
                 break
-            action = np.zeros(14)
-            for arm in (0, 1):
-                t = step * dt
-                pos, rot, g = timelines[arm].command(t, state, *commands[arm])
-                commands[arm] = (pos, rot, g)
-                q = ik.solve(qpos, arm, pos, rot.as_matrix())
-                qpos[ARM_QPOS[arm]] = q
-                action[7 * arm: 7 * arm + 6] = q
-                action[7 * arm + 6] = g
-            env.step(action)
-
-    progress = dense_progress(np.array(flags), np.array(cube), np.array(grip))
-    tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
-    ticks = progress[tick_steps]
-    summary = {
-        "format": LABELS_FORMAT,
-        "episode": spec.name,
-        "source": "sim",
-        "tick_ns": [START_NS + round(s * dt * NS) for s in tick_steps],
-        "labels": interval_labels(ticks).tolist(),
-        "progress": ticks.round(4).tolist(),
-        "success": bool(progress[-1] >= 1.0),
-        "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt,
-                "dense_progress": progress.round(4).tolist()},
-    }
+            env.step(_action(timelines, commands, ik, qpos, state, step * dt))
+    summary = _summary(spec, dense_progress(np.array(flags), np.array(cube), np.array(grip)), n_steps, dt)
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary

@@ -1,5 +1,6 @@
-"""Ground truth from the sim state: contacts (as gym-aloha's reward reads them), dense progress in
-[0, 1] (reach, lift, carry, handover) and tri-state labels per 1 Hz interval.
+"""Ground truth from the sim state: contacts (as gym-aloha's reward reads them) and dense progress in
+[0, 1] (reach, lift, carry, handover); the tri-state labels per 1 Hz interval follow from it by
+the labelling rule, `arm_ros.core.labels.labels_from_progress`.
 
 gym-aloha's stage reward flickers as contacts make and break within a grasp, so contact flags are
 smoothed with a centred median over 0.5 s before they define a stage.
@@ -12,7 +13,6 @@ from scipy.ndimage import median_filter
 from arm_ros.sim.script import MEET
 
 SMOOTH_STEPS = 25  # 0.5 s at 50 Hz
-LABEL_THRESHOLD = 0.02  # |dP| per 1 Hz interval below this is stagnant
 
 CUBE_GEOM = "red_box"
 FINGERS = {
@@ -56,9 +56,3 @@ def dense_progress(flags: np.ndarray, cube: np.ndarray, right_grip: np.ndarray) 
     done = left & ~right & ~table
     progress[done] = 1.0
     return progress.astype(np.float32)
-
-
-def interval_labels(progress_at_ticks: np.ndarray, threshold: float = LABEL_THRESHOLD) -> np.ndarray:
-    """Tri-state label of each interval between consecutive ticks: +1, 0 or -1 (int8)."""
-    delta = np.diff(progress_at_ticks)
-    return np.where(delta > threshold, 1, np.where(delta < -threshold, -1, 0)).astype(np.int8)

@@ -1,3 +1,3 @@
 """Fixtures for tests and benchmarks: synthetic bags and small random-init CLIPs in the on-disk formats the
-real loaders read. Never imported at run time by the package itself."""
-__all__ = ["clip_random", "synthetic"]
+real loaders read, a CPU hog (load) and private ROS domains (dds). Never imported at run time by the package itself."""
+__all__ = ["clip_random", "dds", "load", "synthetic"]

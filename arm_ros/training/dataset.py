@@ -1,8 +1,16 @@
-"""Labelled episodes for training and evaluation: decoded steps aligned with their labels file."""
+"""Labelled episodes for training and evaluation: decoded steps aligned with their labels file.
+
+A bag's labels come from the folders given with `--labels` (in order) or from beside the bag
+(`arm_ros.core.labels.candidate_paths`). Human (and sim) labels win over pseudo-labels for the same
+episode whatever their place; among labels of one kind the first place wins. Pseudo-labels train
+with the loss weight `pseudo_weight`, and those whose stored confidence is below
+`pseudo_confidence` count as unlabelled.
+"""
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -10,14 +18,25 @@ import numpy as np
 from tqdm import tqdm
 
 from arm_ros.core.errors import ArmError
-from arm_ros.core.labels import EpisodeLabels, labels_path, load_labels
+from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
+from arm_ros.core.progress import accumulate
 from arm_ros.core.sampling import Sampling
 from arm_ros.io.discover import find_bags
 from arm_ros.model.losses import IGNORE
 from arm_ros.pipeline.cache import EpisodeSteps, read_steps
 
 log = logging.getLogger("arm_ros.dataset")
+DEFAULT_REGRESS_FRACTION = 0.5  # when nothing else tells: a regressive second loses half
+
+
+@dataclass
+class LabelOptions:
+    """Where labels come from and how pseudo-labels count."""
+
+    dirs: Sequence[Path] = ()
+    pseudo_weight: float = 0.5
+    pseudo_confidence: float = 0.0
 
 
 @dataclass
@@ -25,6 +44,8 @@ class Episode:
     bag: Path
     steps: EpisodeSteps
     labels: EpisodeLabels
+    weight: float = 1.0  # loss weight of the episode's targets (pseudo-labels: LabelOptions.pseudo_weight)
+    features: np.ndarray | None = None  # (N, D) step features of a frozen encoder, computed once
 
     @property
     def interval_target(self) -> np.ndarray:
@@ -35,41 +56,105 @@ class Episode:
         return y
 
 
+def choose_labels(bag: Path, opts: LabelOptions) -> EpisodeLabels | None:
+    """The labels a bag trains on: the first human/sim labels found, else the first pseudo-labels,
+    with pseudo-labels below the confidence threshold unlabelled."""
+    found = [load_labels(p) for p in candidate_paths(bag, opts.dirs)]
+    found.sort(key=lambda lab: lab.source == "pseudo")  # stable: keeps the place order within a kind
+    if not found:
+        return None
+    labels = found[0]
+    if labels.source == "pseudo" and labels.confidence is not None and opts.pseudo_confidence > 0:
+        low = ~(np.nan_to_num(labels.confidence) >= opts.pseudo_confidence)
+        labels.labels[low] = EpisodeLabels.UNLABELLED
+    return labels
+
+
 def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple[int, int],
                   cache_dir: str | Path | None = None, require_labels: bool = True,
-                  sampling: Sampling = Sampling()) -> list[Episode]:
+                  sampling: Sampling = Sampling(), labels: LabelOptions = LabelOptions()) -> list[Episode]:
     """Every bag under `paths` with its labels; bags without labels are skipped with a warning."""
-    bags = find_bags(paths)
+    paths = list(paths)
     episodes = []
-    for bag in tqdm(bags, desc="reading bags", unit="bag", leave=False):
-        lp = labels_path(bag)
-        if lp is None:
+    for bag in tqdm(find_bags(paths), desc="reading bags", unit="bag", leave=False):
+        lab = choose_labels(bag, labels)
+        if lab is None:
             if require_labels:
-                log.warning("%s: no .labels.json or .truth.json beside it; skipped", bag)
+                log.warning("%s: no .labels.json or .truth.json beside it or in --labels; skipped", bag)
             continue
-        labels = load_labels(lp)
         steps = read_steps(bag, preset, image_size, sampling, cache_dir=cache_dir)
-        if len(steps.tick_ns) != len(labels.tick_ns) or (steps.tick_ns != labels.tick_ns).any():
-            raise ArmError(f"{lp}: tick times do not match the bag's {len(steps.tick_ns)} ticks at "
+        if len(steps.tick_ns) != len(lab.tick_ns) or (steps.tick_ns != lab.tick_ns).any():
+            raise ArmError(f"{lab.path}: tick times do not match the bag's {len(steps.tick_ns)} ticks at "
                            f"{sampling.rate_hz:g} Hz (labels made with other sampling settings?)")
-        episodes.append(Episode(bag, steps, labels))
+        episodes.append(Episode(bag, steps, lab, labels.pseudo_weight if lab.source == "pseudo" else 1.0))
     if not episodes:
         raise ArmError(f"no labelled bags in {' '.join(map(str, paths))}")
     return episodes
 
 
-def dataset_statistics(episodes: list[Episode]) -> dict:
-    """Normalisation and reconstruction statistics stored in the checkpoint."""
-    states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
-    ok = [e for e in episodes if e.labels.success]
-    ref = float(np.mean([(e.labels.labels == 1).sum() for e in ok])) if ok else 10.0
-    lost = []  # fraction of the progress lost in each regressive interval
+def label_summary(episodes: list[Episode]) -> str:
+    """'12 human, 28 pseudo': where the training labels came from."""
+    counts = Counter(e.labels.source for e in episodes)
+    return ", ".join(f"{n} {source}" for source, n in sorted(counts.items()))
+
+
+def measured_regress_fraction(episodes: list[Episode]) -> float | None:
+    """Mean fraction of the progress lost in a regressive interval, where labels carry progress."""
+    lost = []
     for e in episodes:
         if e.labels.progress is None:
             continue
         p = e.labels.progress
         idx = np.flatnonzero((e.labels.labels == -1) & (p[:-1] > 0.05))
         lost.extend(np.clip((p[idx] - p[idx + 1]) / p[idx], 0, 1))
-    fraction = float(np.mean(lost)) if lost else 0.5
+    return float(np.mean(lost)) if lost else None
+
+
+def _fraction_ending_at(labels: np.ndarray, target: float) -> float | None:
+    """The regress fraction with which `labels` accumulate to `target` steps at the end, by
+    bisection (the final count falls as the fraction grows); None if no fraction in [0, 1] does."""
+    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
+
+    def final(rho: float) -> float:
+        return float(accumulate(probs, rho, "argmax")[-1])
+
+    if not final(1.0) <= target <= final(0.0):
+        return None
+    low, high = 0.0, 1.0
+    for _ in range(40):
+        mid = (low + high) / 2
+        low, high = (low, mid) if final(mid) < target else (mid, high)
+    return (low + high) / 2
+
+
+def recovery_regress_fraction(episodes: list[Episode]) -> float | None:
+    """The regress fraction tri-state labels alone imply: a successful episode that regressed and
+    recovered ends complete, as a clean one does, so its net accumulated steps should equal the
+    clean successful episodes' mean progressive count. Solved per such episode, averaged; None
+    without both kinds of successful episodes (human/sim labels only)."""
+    done = [e.labels.labels for e in episodes if e.labels.success and e.labels.source != "pseudo"]
+    clean = [int((lab == 1).sum()) for lab in done if not (lab == -1).any()]
+    if not clean:
+        return None
+    found = [_fraction_ending_at(lab, float(np.mean(clean))) for lab in done if (lab == -1).any()]
+    found = [f for f in found if f is not None]
+    return float(np.mean(found)) if found else None
+
+
+def dataset_statistics(episodes: list[Episode], fraction: float | None = None) -> dict:
+    """Normalisation and reconstruction statistics stored in the checkpoint. The reference step
+    count comes from successful episodes with human/sim labels when there are any (pseudo-labels
+    leave low-confidence intervals unlabelled, which would undercount). The regress fraction is
+    `fraction` if given, else measured on labels with progress, else implied by recovered episodes
+    (`recovery_regress_fraction`), else 0.5."""
+    states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
+    ok = [e for e in episodes if e.labels.success and e.labels.source != "pseudo"]
+    ok = ok or [e for e in episodes if e.labels.success]
+    ref = float(np.mean([(e.labels.labels == 1).sum() for e in ok])) if ok else 10.0
+    if fraction is None:
+        fraction = measured_regress_fraction(episodes)
+    if fraction is None:
+        fraction = recovery_regress_fraction(episodes)
     return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple((states.std(0) + 1e-3).tolist()),
-            "ref_progress_steps": max(ref, 1.0), "regress_fraction": fraction}
+            "ref_progress_steps": max(ref, 1.0),
+            "regress_fraction": DEFAULT_REGRESS_FRACTION if fraction is None else fraction}

@@ -1,67 +1,142 @@
 """`arm train`: fit ARM on labelled bags (paper Sec. 3.2, Table of ARM hyperparameters).
 
-Windows of `window` consecutive valid ticks are drawn at random; each yields window-1 interval
-targets and window completion targets (MIMO). AdamW with linear warm-up and cosine decay.
+Every window of `window` consecutive valid ticks trains once per epoch and yields window-1
+interval targets and window completion targets (MIMO). Windows are grouped in chunks of `chunk`
+consecutive ticks (overlapping by window-1, with a random offset per epoch): a chunk's steps are
+encoded once and all its windows are cut from the encoded steps, so a trainable encoder runs 1.5
+times per window (chunk 12, window 5) instead of 5 times. With a frozen encoder (clip) each step is
+encoded once for the whole run, through the engine's on-disk feature cache
+(`Engine.encode_cached`), and epochs cost only the aggregator.
+
+Augmentation: for a trainable encoder, random shifts (up to 4 px) and brightness/contrast jitter
+per chunk; for frozen features, Gaussian noise on the features (`feature_noise`, in units of the
+unit-norm per-camera CLIP embedding) and camera dropout (each camera's feature of a step is zeroed
+with probability `camera_dropout`), since the images no longer pass through the network.
+
+AdamW with linear warm-up and cosine decay. `RECIPES` holds the defaults: `cold-start` (tens of
+episodes, what `arm train` uses unless told otherwise) and `paper` (the paper's large-data table).
 """
 from __future__ import annotations
 
 import math
+import tempfile
 import time
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from arm_ros.core.errors import ArmError
 from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE, arm_loss
 from arm_ros.model.network import ArmModel
 from arm_ros.training.dataset import Episode, dataset_statistics
 
+RECIPES = {
+    # tens of episodes on a CPU: a small aggregator, many epochs, a high learning rate, a short warm-up
+    "cold-start": {"d_model": 128, "n_layers": 4, "n_heads": 4, "epochs": 30, "batch_size": 32, "lr": 3e-4,
+                   "warmup_steps": 100},
+    # the paper's table: d 512, 8 layers, 2 epochs, batch 64, lr 5e-5, 1000 warm-up steps
+    "paper": {"d_model": 512, "n_layers": 8, "n_heads": 8, "epochs": 2, "batch_size": 64, "lr": 5e-5,
+              "warmup_steps": 1000},
+}
+DEFAULT_RECIPE = "cold-start"
+
 
 @dataclass
 class TrainConfig:
-    epochs: int = 2
-    batch_size: int = 64
-    lr: float = 5e-5
+    epochs: int = RECIPES[DEFAULT_RECIPE]["epochs"]
+    batch_size: int = RECIPES[DEFAULT_RECIPE]["batch_size"]  # windows per optimizer step (rounded to chunks)
+    lr: float = RECIPES[DEFAULT_RECIPE]["lr"]
     weight_decay: float = 1e-3
-    warmup_steps: int = 1000
+    warmup_steps: int = RECIPES[DEFAULT_RECIPE]["warmup_steps"]
     lambda_int: float = 1.0
     lambda_succ: float = 1.0
     focal_gamma: float = 2.0
     focal_alpha: float = 2.0
     bf16: bool = False
     augment: bool = True
+    feature_noise: float = 0.01
+    camera_dropout: float = 0.1
+    chunk: int = 12  # ticks encoded together; must be >= window
+    regress_fraction: float | None = None  # None: measured on labels with progress, else 0.5
+    device: str = "cpu"
     seed: int = 0
 
 
-def windows_of(episodes: list[Episode], window: int) -> list[tuple[int, int]]:
-    """(episode, start) of every run of `window` valid ticks."""
+@dataclass(frozen=True)
+class Chunk:
+    episode: int
+    start: int
+    length: int  # real ticks; the chunk is padded to TrainConfig.chunk by repeating its last tick
+
+
+@dataclass
+class TrainResult:
+    model: ArmModel
+    history: list[dict] = field(default_factory=list)
+    saved: bool = False  # whether a checkpoint was written
+    optimizer_steps: int = 0
+    seconds: float = 0.0  # wall time of the optimizer steps (feature extraction and validation excluded)
+    cpu_seconds: float = 0.0  # CPU time of this process over the same steps (all threads): less
+    # sensitive than wall time to other processes sharing the machine
+
+
+def _valid_runs(valid: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.diff(np.r_[0, np.asarray(valid, np.int8), 0])
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def chunks_of(episodes: list[Episode], window: int, chunk: int, offset: int = 0) -> list[Chunk]:
+    """Chunks that hold every window of every valid run exactly once; `offset` (0 <= offset <
+    chunk - window + 1) shifts the chunk boundaries, a leading chunk covering the windows before it."""
+    stride = chunk - window + 1
     out = []
     for i, e in enumerate(episodes):
-        valid = e.steps.valid
-        for s in range(0, len(valid) - window + 1):
-            if valid[s:s + window].all():
-                out.append((i, s))
+        for a, b in _valid_runs(e.steps.valid):
+            if b - a < window:
+                continue
+            first = a + offset % stride if b - a > chunk else a
+            if first > a:
+                out.append(Chunk(i, a, first - a + window - 1))
+            out += [Chunk(i, s, min(chunk, b - s)) for s in range(first, b - window + 1, stride)]
     return out
 
 
-def batch_tensors(episodes: list[Episode], items: list[tuple[int, int]], window: int) -> dict[str, torch.Tensor]:
-    imgs, states, y_int, y_comp = [], [], [], []
-    for i, s in items:
-        e = episodes[i]
-        imgs.append(e.steps.images[s:s + window])
-        states.append(e.steps.state[s:s + window])
-        y_int.append(e.interval_target[s:s + window - 1])
-        y_comp.append(e.labels.completion[s:s + window])
-    return {"images": torch.from_numpy(np.stack(imgs)), "state": torch.from_numpy(np.stack(states)),
-            "interval": torch.from_numpy(np.stack(y_int)), "completion": torch.from_numpy(np.stack(y_comp))}
+def chunk_tensors(episodes: list[Episode], chunks: list[Chunk], chunk: int, window: int,
+                  per_tick: list[dict[str, np.ndarray]] | None = None) -> dict[str, torch.Tensor]:
+    """Stacked chunk inputs and targets: `steps` (images or frozen features), `state`, `interval`,
+    `completion`, `weight` (per window: the episode's weight, 0 for windows in the padding) and
+    any extra per-tick targets of `per_tick`."""
+    cols: dict[str, list[np.ndarray]] = {}
+    for c in chunks:
+        e = episodes[c.episode]
+        idx = c.start + np.minimum(np.arange(chunk), c.length - 1)
+        y_int = e.interval_target[c.start + np.minimum(np.arange(chunk - 1), c.length - 2)]
+        y_int[np.arange(chunk - 1) >= c.length - 1] = IGNORE
+        row = {"steps": e.features[idx] if e.features is not None else e.steps.images[idx],
+               "state": e.steps.state[idx], "interval": y_int, "completion": e.labels.completion[idx],
+               "weight": np.where(np.arange(chunk - window + 1) + window <= c.length, e.weight, 0.0)
+               .astype(np.float32)}
+        for key, values in (per_tick[c.episode] if per_tick else {}).items():
+            row[key] = values[idx]
+        for key, value in row.items():
+            cols.setdefault(key, []).append(value)
+    return {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
+
+
+def unfold(x: torch.Tensor, window: int) -> torch.Tensor:
+    """(C, L, ...) -> (C * (L - window + 1), window, ...): every window of every chunk."""
+    w = x.unfold(1, window, 1)  # (C, L-window+1, ..., window)
+    return w.movedim(-1, 2).reshape(-1, window, *x.shape[2:])
 
 
 def augment(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Random shifts (up to 4 px) and brightness/contrast jitter per frame: robustness to camera
+    """Random shifts (up to 4 px) and brightness/contrast jitter per chunk: robustness to camera
     placement and lighting, which real rigs vary."""
     b = images.shape[0]
     x = images.float()
@@ -72,91 +147,178 @@ def augment(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return (x * gain + bias).clamp(0, 255).to(torch.uint8)
 
 
-def forward_windows(model: ArmModel, batch: dict[str, torch.Tensor], bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    images = batch["images"]
-    b, t = images.shape[:2]
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        feats = model.encode_steps(images.flatten(0, 1)).reshape(b, t, -1)
-        interval, completion = model(feats.float(), batch["state"], torch.zeros(b, dtype=torch.long))
+def augment_features(feats: torch.Tensor, n_cameras: int, tc: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    """Frozen-feature augmentation: Gaussian noise, and each camera's feature of a step zeroed with
+    probability `camera_dropout` (the model must not lean on one camera)."""
+    noisy = feats + tc.feature_noise * torch.randn(feats.shape, generator=gen)
+    keep = (torch.rand(*feats.shape[:-1], n_cameras, generator=gen) >= tc.camera_dropout).float()
+    return noisy * keep.repeat_interleave(feats.shape[-1] // n_cameras, dim=-1)
+
+
+def augmented(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig, gen: torch.Generator) -> dict:
+    """The batch with the augmentation that fits its inputs (images or frozen features)."""
+    if not tc.augment:
+        return batch
+    steps = batch["steps"]
+    if steps.dtype == torch.uint8:
+        return {**batch, "steps": augment(steps, gen)}
+    return {**batch, "steps": augment_features(steps, len(model.cfg.cameras), tc, gen)}
+
+
+def window_inputs(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step features and states of every window in the batch, (W, window, D) and (W, window, 14);
+    uint8 steps (images) are encoded here, once per chunk step."""
+    device = next(model.aggregator.parameters()).device
+    steps = batch["steps"].to(device)
+    c, length = steps.shape[:2]
+    if steps.dtype == torch.uint8:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.bf16):
+            steps = model.encode_steps(steps.flatten(0, 1)).reshape(c, length, -1)
+    return unfold(steps.float(), model.cfg.window), unfold(batch["state"].to(device), model.cfg.window)
+
+
+def forward_chunks(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval and completion logits of every window in the batch."""
+    feats, state = window_inputs(model, batch, tc)
+    with torch.autocast(feats.device.type, dtype=torch.bfloat16, enabled=tc.bf16):
+        interval, completion = model(feats, state, torch.zeros(len(feats), dtype=torch.long, device=feats.device))
     return interval.float(), completion.float()
 
 
+def batch_loss(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig) -> tuple[torch.Tensor, dict]:
+    """L_ARM over every window of the batch, each weighted by its episode's weight."""
+    interval, completion = forward_chunks(model, batch, tc)
+    w, device = model.cfg.window, interval.device
+    y_int = unfold(batch["interval"], w - 1).to(device)
+    y_comp = unfold(batch["completion"], w).to(device)
+    weight = batch["weight"].reshape(-1, 1).to(device)
+    loss, parts = arm_loss(interval, y_int, completion, y_comp, weight.expand_as(y_comp), tc.lambda_int,
+                           tc.lambda_succ, tc.focal_gamma, tc.focal_alpha, interval_weight=weight.expand_as(y_int))
+    return loss, {**parts, "interval": interval, "y_int": y_int, "completion": completion, "y_comp": y_comp,
+                  "weight": weight}
+
+
 def evaluate_windows(model: ArmModel, episodes: list[Episode], tc: TrainConfig) -> dict[str, float]:
-    """Held-out loss and window-level accuracies (episode-level metrics live in arm_ros.evaluate)."""
+    """Held-out loss and window-level accuracies (episode-level metrics live in pipeline.evaluate)."""
     model.eval()
-    items = windows_of(episodes, model.cfg.window)[:: max(1, model.cfg.window - 1)]
+    chunks = chunks_of(episodes, model.cfg.window, tc.chunk)
     losses, correct, total, comp_correct, comp_total = [], 0, 0, 0, 0
+    per_batch = chunks_per_batch(tc, model.cfg.window)
     with torch.no_grad():
-        for k in range(0, len(items), tc.batch_size):
-            batch = batch_tensors(episodes, items[k:k + tc.batch_size], model.cfg.window)
-            interval, completion = forward_windows(model, batch, tc.bf16)
-            loss, _ = arm_loss(interval, batch["interval"], completion, batch["completion"],
-                               torch.ones_like(completion), tc.lambda_int, tc.lambda_succ, tc.focal_gamma, tc.focal_alpha)
-            losses.append(float(loss))
-            mask = batch["interval"] != IGNORE
-            correct += int((interval.argmax(-1) == batch["interval"])[mask].sum())
+        for k in range(0, len(chunks), per_batch):
+            loss, out = batch_loss(model, chunk_tensors(episodes, chunks[k:k + per_batch], tc.chunk,
+                                                        model.cfg.window), tc)
+            losses.append(float(loss.detach()))
+            real = out["weight"][:, 0] > 0
+            mask = (out["y_int"] != IGNORE) & real[:, None]
+            correct += int((out["interval"].argmax(-1) == out["y_int"])[mask].sum())
             total += int(mask.sum())
-            comp_correct += int(((completion > 0) == (batch["completion"] > 0.5)).sum())
-            comp_total += completion.numel()
+            comp_correct += int(((out["completion"] > 0) == (out["y_comp"] > 0.5))[real].sum())
+            comp_total += int(real.sum()) * out["completion"].shape[1]
     model.train()
     return {"loss": float(np.mean(losses)) if losses else math.nan, "acc": correct / max(total, 1),
             "comp_acc": comp_correct / max(comp_total, 1)}
 
 
-def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out: str | Path,
-          log=print) -> tuple[ArmModel, list[dict]]:
-    """Train and save the checkpoint with the best held-out loss (the last one without held-out data)."""
-    torch.manual_seed(tc.seed)
-    gen = torch.Generator().manual_seed(tc.seed)
-    cfg = replace(cfg, **dataset_statistics(train_eps))
-    model = ArmModel(cfg).train()
-    params = [p for p in model.parameters() if p.requires_grad]
+def chunks_per_batch(tc: TrainConfig, window: int) -> int:
+    return max(1, round(tc.batch_size / (tc.chunk - window + 1)))
+
+
+def optimizer(params: list[torch.nn.Parameter], tc: TrainConfig, total_steps: int):
+    """AdamW with linear warm-up (at most 10 % of training) and cosine decay to 0."""
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    items = windows_of(train_eps, cfg.window)
-    if not items:
-        raise ValueError(f"no run of {cfg.window} valid ticks in the training bags")
-    steps_per_epoch = math.ceil(len(items) / tc.batch_size)
-    total = steps_per_epoch * tc.epochs
-    warmup = min(tc.warmup_steps, max(1, total // 10))
+    warmup = min(tc.warmup_steps, max(1, total_steps // 10))
 
     def lr_at(step: int) -> float:
         if step < warmup:
             return (step + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total_steps - warmup))))
 
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
-    history, best, step = [], math.inf, 0
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+
+
+def frozen_features(model: ArmModel, episodes: list[Episode], tc: TrainConfig,
+                    cache_dir: str | Path | None) -> ArmModel:
+    """Encode every step of `episodes` once with the frozen encoder, through the engine's feature
+    cache; returns the engine's model, which the training then fits (its encoder is shared)."""
+    from arm_ros.pipeline.engine import Engine
+
+    with tempfile.TemporaryDirectory(prefix="arm_train_") as tmp:
+        save_checkpoint(model, Path(tmp) / "init")
+        engine = Engine(Path(tmp) / "init", device=tc.device, precision="bf16" if tc.bf16 else "fp32")
+    for e in tqdm(episodes, desc="encoding steps", unit="bag", leave=False):
+        e.features = engine.encode_cached(e.steps.images, e.steps.key, cache_dir)
+    return engine.model.float()
+
+
+def run_epoch(model: ArmModel, episodes: list[Episode], tc: TrainConfig, opt, sched, gen: torch.Generator,
+              desc: str, loss_of: Callable = batch_loss, per_tick: list[dict[str, np.ndarray]] | None = None
+              ) -> tuple[list[float], float, float]:
+    """One pass over every window in shuffled chunks, minimising `loss_of(model, batch, tc)`;
+    returns the batch losses, the wall seconds and the process CPU seconds spent."""
+    w = model.cfg.window
+    chunks = chunks_of(episodes, w, tc.chunk, int(torch.randint(0, tc.chunk - w + 1, (1,), generator=gen)))
+    order = torch.randperm(len(chunks), generator=gen).tolist()
+    per_batch = chunks_per_batch(tc, w)
+    params = [p for group in opt.param_groups for p in group["params"]]
+    losses, t0, cpu0 = [], time.perf_counter(), time.process_time()
+    bar = tqdm(range(0, len(order), per_batch), desc=desc, unit="batch", leave=False)
+    for k in bar:
+        batch = chunk_tensors(episodes, [chunks[i] for i in order[k:k + per_batch]], tc.chunk, w, per_tick)
+        loss, _ = loss_of(model, augmented(model, batch, tc, gen), tc)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+    return losses, time.perf_counter() - t0, time.process_time() - cpu0
+
+
+def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig,
+            cache_dir: str | Path | None) -> ArmModel:
+    """The model to train, with the training set's statistics; frozen features computed once."""
+    if tc.chunk < cfg.window:
+        raise ArmError(f"chunk ({tc.chunk}) must be at least the window ({cfg.window})")
+    if not chunks_of(train_eps, cfg.window, tc.chunk):
+        raise ArmError(f"no run of {cfg.window} valid ticks in the training bags")
+    if val_eps and not chunks_of(val_eps, cfg.window, tc.chunk):
+        raise ArmError(f"no run of {cfg.window} valid ticks in the held-out bags: nothing to select a "
+                         "checkpoint on (give other --val bags, or none)")
+    torch.manual_seed(tc.seed)
+    model = ArmModel(replace(cfg, **dataset_statistics(train_eps, tc.regress_fraction)))
+    if not model.encoder.trainable:
+        model = frozen_features(model, train_eps + val_eps, tc, cache_dir)
+    return model.to(tc.device).train()
+
+
+def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out: str | Path,
+          log=print, cache_dir: str | Path | None = None) -> TrainResult:
+    """Train and save the checkpoint with the best held-out loss (the last one without held-out data)."""
+    model = prepare(train_eps, val_eps, cfg, tc, cache_dir)
+    gen = torch.Generator().manual_seed(tc.seed)
+    steps_per_epoch = math.ceil(len(chunks_of(train_eps, cfg.window, tc.chunk)) / chunks_per_batch(tc, cfg.window))
+    opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * tc.epochs)
+    result, best = TrainResult(model), math.inf
     meta = {"train_episodes": [str(e.bag) for e in train_eps], "val_episodes": [str(e.bag) for e in val_eps],
-            "train": tc.__dict__}
+            "train": {k: v for k, v in tc.__dict__.items()}}
     for epoch in range(tc.epochs):
-        t0 = time.perf_counter()
-        order = torch.randperm(len(items), generator=gen).tolist()
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{tc.epochs}", unit="batch", leave=False)
-        running = []
-        for b in bar:
-            batch = batch_tensors(train_eps, [items[i] for i in order[b * tc.batch_size:(b + 1) * tc.batch_size]],
-                                  cfg.window)
-            if tc.augment:
-                batch["images"] = augment(batch["images"], gen)
-            interval, completion = forward_windows(model, batch, tc.bf16)
-            loss, parts = arm_loss(interval, batch["interval"], completion, batch["completion"],
-                                   torch.ones_like(completion), tc.lambda_int, tc.lambda_succ,
-                                   tc.focal_gamma, tc.focal_alpha)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            sched.step()
-            step += 1
-            running.append(float(loss))
-            bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
-        row = {"epoch": epoch + 1, "train_loss": float(np.mean(running)), "seconds": time.perf_counter() - t0}
+        losses, seconds, cpu = run_epoch(model, train_eps, tc, opt, sched, gen, f"epoch {epoch + 1}/{tc.epochs}")
+        result.optimizer_steps += len(losses)
+        result.seconds += seconds
+        result.cpu_seconds += cpu
+        row = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "seconds": seconds,
+               "ms_per_step": 1000 * seconds / max(1, len(losses)), "cpu_ms_per_step": 1000 * cpu / max(1, len(losses))}
         if val_eps:
             row.update({f"val_{k}": v for k, v in evaluate_windows(model, val_eps, tc).items()})
-        history.append(row)
+        result.history.append(row)
         log("  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
         score = row.get("val_loss", -epoch)
         if score <= best:
             best = score
-            save_checkpoint(model, out, {**meta, "history": history})
-    return model, history
+            save_checkpoint(model, out, {**meta, "history": result.history})
+            result.saved = True
+    return result

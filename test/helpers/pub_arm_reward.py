@@ -3,8 +3,10 @@ import sys
 import time
 
 import rclpy
+import rclpy.duration
 from arm_ros_msgs.msg import ArmReward
 from builtin_interfaces.msg import Time
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from arm_ros.nodes.ros_env import configure_dds
 
@@ -14,7 +16,8 @@ def main() -> None:
     configure_dds()
     rclpy.init()
     node = rclpy.create_node("test_arm_reward_pub")
-    pub = node.create_publisher(ArmReward, "/test/reward", 10)
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = node.create_publisher(ArmReward, "/test/reward", qos)
     deadline = time.monotonic() + 20.0
     while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
@@ -29,7 +32,8 @@ def main() -> None:
         msg.model_id = "test-model"
         pub.publish(msg)
         time.sleep(0.02)
-    time.sleep(0.5)  # let reliable delivery finish before the participant goes away
+    # let reliable delivery finish before the participant goes away: wait until every sample is acknowledged
+    pub.wait_for_all_acked(rclpy.duration.Duration(seconds=20))
     node.destroy_node()
     rclpy.shutdown()
 

@@ -1,0 +1,62 @@
+"""`arm label`: label bags by keyboard in the browser (labeler: LabelSession + the web server)."""
+from __future__ import annotations
+
+import argparse
+import secrets
+
+from arm_ros.cli.common import add_cache_args, add_sampling_args, command, sampling_from, setup_inference
+from arm_ros.core.errors import ArmError
+
+LOCALHOST = "127.0.0.1"
+DEFAULT_PORT = 8770
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    lb = command(sub, "label", "label bags in the browser: tri-state per second and success, by keyboard", """\
+  arm label demos/ --preset trossen_aloha                 # open the printed URL in a browser
+  arm label demos/ --preset trossen_aloha --model models/arm_sim_cnn   # correct the model's suggestions
+  arm label demos/ --host 0.0.0.0 --port 8770             # label from another machine (URL carries a token)
+
+keys: + or = progressive, 0 or space stagnant, - regressive, arrows move, shift+arrows select a range
+(then a label key labels all of it), Enter accepts the model's suggestion, Backspace clears, s toggles
+success, u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json beside each bag.""")
+    lb.add_argument("paths", nargs="+", metavar="BAG", help="bag directories, .mcap files, or folders of them")
+    lb.add_argument("--model", default=None,
+                    help="prefill the model's predictions as suggestions (default: none; frames at --image-size)")
+    lb.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
+                    help="with --model: `arm annotate`'s MIMO windows or the live node's causal window (default: mimo)")
+    lb.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                    help="frame size shown without --model (default: 96 72, `arm train`'s cnn input)")
+    lb.add_argument("--host", default=LOCALHOST, help=f"address to listen on (default: {LOCALHOST}, this machine only)")
+    lb.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default: {DEFAULT_PORT}; 0 = any free port)")
+    lb.add_argument("--device", default="cpu", help="with --model: cpu or cuda")
+    lb.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    lb.add_argument("--clip-path", default=None, help="override the checkpoint's CLIP path")
+    add_sampling_args(lb, rate_default=None)
+    add_cache_args(lb)
+    lb.set_defaults(handler=cmd_label)
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from arm_ros.core.presets import load_preset
+    from arm_ros.labeler.episodes import DEFAULT_IMAGE_SIZE, LabelSession
+    from arm_ros.labeler.server import listen, make_app, serve, url
+
+    if args.model and args.image_size:
+        raise ArmError("--image-size: with --model the frames are the model's own size; give one or the other")
+    if args.model:
+        engine, preset, sampling = setup_inference(args)
+    else:
+        engine, preset, sampling = None, load_preset(args.preset), sampling_from(args, 1.0)
+    sock = listen(args.host, args.port)  # before decoding: a busy port fails at once
+    session = LabelSession.open(args.paths, preset, sampling, image_size=tuple(args.image_size or DEFAULT_IMAGE_SIZE),
+                                cache_dir=args.cache, engine=engine, mode=args.mode)
+    token = secrets.token_urlsafe(16)
+    done = sum(e.labelled() for e in session.episodes)
+    total = sum(int(e.labelable.sum()) for e in session.episodes)
+    print(f"labelling {len(session.episodes)} episode(s), {done}/{total} intervals labelled so far"
+          + (f", suggestions from {session.model_id}" if engine else ""))
+    print(f"open {url(sock, args.host, token)}   (Ctrl+C to stop; labels autosave beside each bag)", flush=True)
+    serve(make_app(session, token), sock)
+    return 0
+

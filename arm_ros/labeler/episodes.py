@@ -1,0 +1,230 @@
+"""What `arm label` serves: per bag, the 1 Hz steps the model sees, the labels so far and the model's suggestions.
+
+Frames come from the one sampler (`pipeline.cache.read_steps` with the preset's Sampling, at the
+encoder's image size), so a label typed for interval i is about exactly the two ticks the model is
+trained on, and the file's `tick_ns` are the sampler's ticks, which `arm train` checks. Labels are
+written with `core.labels.write_labels` (source "human") to `<bag>.labels.json` beside the bag,
+where `labels_path()` finds them; the bag itself is only read.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from tqdm import tqdm
+
+from arm_ros.core.errors import ArmError
+from arm_ros.core.labels import EpisodeLabels, load_labels, write_labels
+from arm_ros.core.presets import CAMERAS, Preset
+from arm_ros.core.sampling import Sampling
+from arm_ros.core.time import NS
+from arm_ros.io.discover import bag_name, find_bags
+from arm_ros.io.images import encode_png
+from arm_ros.pipeline.cache import EpisodeSteps, read_steps
+
+if TYPE_CHECKING:  # torch is imported only when a model is given
+    from arm_ros.pipeline.annotate import EpisodeAnnotation
+    from arm_ros.pipeline.engine import Engine
+
+log = logging.getLogger("arm_ros.labeler")
+
+DEFAULT_IMAGE_SIZE = (96, 72)  # `arm train`'s cnn input size: what a model trained on these labels sees
+MODES = ("mimo", "causal")
+LABEL_VALUES = (-1, 0, 1, None)
+STEPS_IN_MEMORY = 3  # decoded episodes kept for serving frames; others are re-read from the step cache
+
+
+def labels_dest(bag: Path) -> Path:
+    """Where the labels of `bag` go: `<bag>.labels.json` beside it, the first place `labels_path()` looks."""
+    stem = bag.with_suffix("") if bag.suffix == ".mcap" else bag
+    return stem.parent / f"{stem.name}.labels.json"
+
+
+@dataclass
+class LabelEpisode:
+    """One bag being labelled: its ticks and state (small, kept), its labels, the model's suggestions."""
+
+    bag: Path
+    name: str
+    dest: Path
+    key: str  # the step cache key: frames are re-read from the cache by it
+    tick_ns: np.ndarray  # (N,) int64, the sampler's ticks
+    valid: np.ndarray  # (N,) bool
+    state: np.ndarray  # (N, 14) float32
+    warnings: list[str]
+    labels: list[int | None]  # (N-1,) per interval (tick i, tick i+1]
+    success: bool
+    suggestion: EpisodeAnnotation | None = None  # the model's outputs, when a model is given
+
+    @property
+    def labelable(self) -> np.ndarray:
+        """Intervals whose both ticks are valid; training ignores the others, so the page locks them."""
+        return self.valid[:-1] & self.valid[1:]
+
+    def labelled(self) -> int:
+        return sum(v is not None for v in self.labels)
+
+
+def _resume(episode: LabelEpisode) -> None:
+    """Take the labels and success of an existing `<bag>.labels.json`, after checking it is ours to extend."""
+    if not episode.dest.is_file():
+        return
+    old: EpisodeLabels = load_labels(episode.dest)
+    if old.source != "human":
+        raise ArmError(f"{episode.dest}: holds {old.source!r} labels, not a person's; move it away to label "
+                       "this bag by hand")
+    if len(old.tick_ns) != len(episode.tick_ns) or (old.tick_ns != episode.tick_ns).any():
+        raise ArmError(f"{episode.dest}: tick times do not match the bag's {len(episode.tick_ns)} ticks "
+                       "(labels made with other sampling settings? pass the same --preset/--rate-hz/--max-age)")
+    if old.progress is not None:
+        log.warning("%s: has a progress array, which saving from the labelling page will drop", episode.dest)
+    episode.labels = [None if v == EpisodeLabels.UNLABELLED else int(v) for v in old.labels]
+    episode.success = old.success
+
+
+class LabelSession:
+    """The bags of one `arm label` run; thread-safe where the web server calls it from its worker threads."""
+
+    def __init__(self, episodes: list[LabelEpisode], preset: Preset, sampling: Sampling,
+                 image_size: tuple[int, int], cache_dir: Path | None, model_id: str | None = None) -> None:
+        self.episodes, self.preset, self.sampling = episodes, preset, sampling
+        self.image_size, self.cache_dir, self.model_id = image_size, cache_dir, model_id
+        self._steps: OrderedDict[int, EpisodeSteps] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(cls, paths: Sequence[str | Path], preset: Preset, sampling: Sampling, *,
+             image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, cache_dir: Path | None = None,
+             engine: Engine | None = None, mode: str = "mimo") -> LabelSession:
+        """Decode every bag (with a progress bar), run the model over it if given, and resume its labels."""
+        if mode not in MODES:
+            raise ArmError(f"mode must be one of {MODES}, got {mode!r}")
+        bags = find_bags(paths)
+        if not bags:
+            raise ArmError(f"no bags found in {' '.join(map(str, paths))}")
+        dests = [labels_dest(b) for b in bags]
+        if len(set(dests)) != len(dests):
+            raise ArmError("a bag is given twice (its labels file would be written twice)")
+        if engine is not None:
+            image_size = engine.cfg.image_size
+        session = cls([], preset, sampling, tuple(image_size), cache_dir, engine.model_id if engine else None)
+        for bag in tqdm(bags, desc="decoding", unit="bag"):
+            session.episodes.append(session._load(bag, engine, mode))
+        return session
+
+    def _load(self, bag: Path, engine: Engine | None, mode: str) -> LabelEpisode:
+        steps = read_steps(bag, self.preset, self.image_size, self.sampling, cache_dir=self.cache_dir)
+        if len(steps) < 2:
+            raise ArmError(f"{bag}: {len(steps)} tick(s) at {self.sampling.rate_hz:g} Hz; nothing to label")
+        if not steps.valid.any():
+            raise ArmError(f"{bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
+        suggestion = predict(engine, steps, mode, self.cache_dir) if engine is not None else None
+        episode = LabelEpisode(bag, bag_name(bag), labels_dest(bag), steps.key, steps.tick_ns, steps.valid,
+                               steps.state, list(steps.warnings), [None] * (len(steps) - 1),
+                               bool(suggestion.success) if suggestion is not None else False, suggestion)
+        _resume(episode)
+        self._remember(len(self.episodes), steps)
+        return episode
+
+    def _remember(self, index: int, steps: EpisodeSteps) -> None:
+        self._steps[index] = steps
+        self._steps.move_to_end(index)
+        while len(self._steps) > STEPS_IN_MEMORY:
+            self._steps.popitem(last=False)
+
+    def episode(self, index: int) -> LabelEpisode:
+        if not 0 <= index < len(self.episodes):
+            raise KeyError(index)
+        return self.episodes[index]
+
+    def frame_png(self, index: int, tick: int, camera: str) -> bytes:
+        """One camera frame of one tick, exactly as the encoder gets it, as PNG (lossless)."""
+        episode = self.episode(index)
+        if camera not in CAMERAS or not 0 <= tick < len(episode.tick_ns):
+            raise KeyError((tick, camera))
+        with self._lock:
+            steps = self._steps.get(index)
+            if steps is None:
+                steps = read_steps(episode.bag, self.preset, self.image_size, self.sampling, cache_dir=self.cache_dir)
+            self._remember(index, steps)
+        return encode_png(steps.images[tick, CAMERAS.index(camera)])
+
+    def save(self, index: int, labels: list, success: object) -> LabelEpisode:
+        """Validate what the page sent and write it atomically; ValueError or TypeError says what is wrong."""
+        episode = self.episode(index)
+        if not isinstance(success, bool) or not isinstance(labels, list):
+            raise TypeError("expected {\"labels\": [-1|0|1|null, ...], \"success\": true|false}")
+        if len(labels) != len(episode.labels):
+            raise ValueError(f"{len(labels)} labels for {len(episode.labels)} intervals")
+        if any(isinstance(v, bool) or v not in LABEL_VALUES for v in labels):
+            raise ValueError("labels must be -1, 0, 1 or null")
+        locked = [i for i, v in enumerate(labels) if v is not None and not episode.labelable[i]]
+        if locked:
+            raise ValueError(f"intervals {locked} touch a skipped tick and cannot be labelled")
+        with self._lock:
+            write_labels(episode.dest, episode.name, episode.tick_ns, labels, success, "human")
+            episode.labels, episode.success = list(labels), success
+        return episode
+
+
+def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | None) -> EpisodeAnnotation:
+    """The model's outputs for one bag through `arm annotate`'s own functions (features, windows, progress)."""
+    from arm_ros.pipeline.annotate import AnnotateOptions, EpisodeAnnotation, causal_predictions, mimo_predictions
+
+    feats = engine.encode_cached(steps.images, steps.key, cache_dir)
+    opts = AnnotateOptions(mode=mode, plots=False, mcap=False)
+    if mode == "mimo":
+        probs, comp, progress, wstart = mimo_predictions(engine, [(feats, steps)], opts)[0]
+    else:
+        probs, comp, progress, wstart = causal_predictions(engine, feats, steps, opts)
+    return EpisodeAnnotation(steps.name, steps.tick_ns, steps.valid, probs, comp, progress, wstart, steps.newest_ns,
+                             steps.frame_ns, steps.warnings)
+
+
+def _finite(values: np.ndarray, digits: int = 4) -> list:
+    """A float array as JSON: rounded, None where NaN (JSON has no NaN)."""
+    return [None if not np.isfinite(v) else round(float(v), digits) for v in np.asarray(values, np.float64).ravel()]
+
+
+def joint_names(preset: Preset) -> list[str]:
+    """The 14 state dimensions by arm and joint, for the plot's legend."""
+    names = []
+    for arm, source in zip(("left", "right"), preset.state):
+        names += [f"{arm} {n}" for n in (source.names or [f"joint {i}" for i in source.indices])]
+    return names
+
+
+def suggestion_json(episode: LabelEpisode) -> dict | None:
+    """The model's interval labels (argmax) with their confidence, completion and progress, for the page."""
+    ann = episode.suggestion
+    if ann is None:
+        return None
+    probs = ann.probs[1:]
+    known = ~np.isnan(probs).any(1)
+    return {"labels": [int(p.argmax()) - 1 if ok else None for p, ok in zip(probs, known)],
+            "confidence": [round(float(p.max()), 4) if ok else None for p, ok in zip(probs, known)],
+            "probs": [_finite(p) if ok else None for p, ok in zip(probs, known)],
+            "completion": _finite(ann.completion), "progress": _finite(ann.progress),
+            "success": bool(ann.success)}
+
+
+def summary_json(session: LabelSession) -> list[dict]:
+    return [{"index": i, "name": e.name, "intervals": len(e.labels), "labelable": int(e.labelable.sum()),
+             "labelled": e.labelled(), "success": e.success} for i, e in enumerate(session.episodes)]
+
+
+def episode_json(session: LabelSession, index: int) -> dict:
+    """Everything the page draws for one episode; tick times go as seconds (ns overflow JS numbers)."""
+    e = session.episode(index)
+    return {"index": index, "name": e.name, "bag": str(e.bag), "dest": str(e.dest), "key": e.key,
+            "t_s": [round(float(t - e.tick_ns[0]) / NS, 3) for t in e.tick_ns], "valid": e.valid.tolist(),
+            "labelable": e.labelable.tolist(), "state": [_finite(s, 3) for s in e.state],
+            "joint_names": joint_names(session.preset), "labels": e.labels, "success": e.success,
+            "warnings": e.warnings, "cameras": list(CAMERAS), "image_size": list(session.image_size),
+            "rate_hz": session.sampling.rate_hz, "model": session.model_id, "suggestion": suggestion_json(e)}

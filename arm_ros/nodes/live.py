@@ -1,0 +1,189 @@
+"""The live node's bookkeeping, free of rclpy so it can be tested without DDS: stream buffers shared
+by the intake and the tick worker, the tick schedule, clock-jump detection and camera transport
+discovery.
+
+- `StreamBuffers`: per-stream records (one lock; the intake thread writes, the worker reads); the
+  streams' first messages anchor the schedule, as the offline reader's first tick does.
+- `TickSchedule`: tick k at anchor + k * period, due at + latency. A node that fell behind (a tick
+  computed longer than the period, or the clock jumped forward) takes the latest due tick and
+  skips the older ones, so its output never lags further and further behind.
+- `ClockWatch`: a step of the ROS clock back by more than a threshold (sim time restarting, a bag
+  played again), or forward by more than the threshold beyond the wall time that passed.
+- `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
+- `choose_transport`: TOPIC (raw Image) if it is published, else TOPIC/compressed.
+"""
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+from arm_ros.core.sampling import Record
+from arm_ros.core.time import NS
+from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE
+
+BUFFER_S = 2.0  # records older than max_age + this (receive time) are dropped from the buffers
+RATE_WINDOW_S = 2.0  # arrivals counted for the per-stream rate in /diagnostics
+TRANSPORTS = {"raw": ("", IMAGE), "compressed": ("/compressed", COMPRESSED_IMAGE)}  # suffix, message type
+
+
+class StreamBuffers:
+    """Records per stream key, bounded by receive time; thread-safe."""
+
+    def __init__(self, keys: Sequence[str], stamp_source: str, max_age_ns: int) -> None:
+        self.keys, self.stamp_source, self.max_age_ns = list(keys), stamp_source, max_age_ns
+        self.lock = threading.Lock()
+        self.clear()
+
+    def clear(self, rejoin: bool = False) -> None:
+        """Forget every record. `rejoin` (after a backward clock jump): until every stream has a first
+        message again, drop messages stamped more than max_age ahead of the clock, which are still in
+        flight from before the jump and would anchor the new schedule in the future."""
+        with self.lock:
+            self.records: dict[str, deque[Record]] = {k: deque() for k in self.keys}
+            self.arrivals: dict[str, deque[int]] = {k: deque() for k in self.keys}
+            self.first_ns: dict[str, int] = {}
+            self.rejoin = rejoin
+
+    def add(self, key: str, rec: Record, now_ns: int) -> None:
+        time_ns = rec.time(self.stamp_source)
+        with self.lock:
+            if self.rejoin and time_ns > now_ns + self.max_age_ns:
+                return
+            buf, arrivals = self.records[key], self.arrivals[key]
+            buf.append(rec)
+            horizon = rec.recv_ns - self.max_age_ns - round(BUFFER_S * NS)
+            while buf and buf[0].recv_ns < horizon:
+                buf.popleft()
+            arrivals.append(rec.recv_ns)
+            while arrivals and arrivals[0] < rec.recv_ns - round(RATE_WINDOW_S * NS):
+                arrivals.popleft()
+            self.first_ns.setdefault(key, time_ns)
+            self.rejoin = self.rejoin and len(self.first_ns) < len(self.keys)
+
+    def snapshot(self) -> dict[str, list[Record]]:
+        with self.lock:
+            return {k: list(v) for k, v in self.records.items()}
+
+    def anchor_ns(self) -> int | None:
+        """The first tick: the latest of the streams' first message times, once every stream has one."""
+        with self.lock:
+            return max(self.first_ns.values()) if len(self.first_ns) == len(self.keys) else None
+
+    def missing(self) -> list[str]:
+        with self.lock:
+            return [k for k in self.keys if k not in self.first_ns]
+
+    def stats(self, key: str, t_ns: int) -> tuple[float, float | None]:
+        """(arrival rate in Hz, age in s of the newest message at t_ns, None without one)."""
+        with self.lock:
+            buf = self.records[key]
+            age = (t_ns - buf[-1].time(self.stamp_source)) / NS if buf else None
+            return len(self.arrivals[key]) / RATE_WINDOW_S, age
+
+
+class TickSchedule:
+    """Tick k of an episode at anchor + k * period, due at that time + latency."""
+
+    def __init__(self, period_ns: int, latency_ns: int) -> None:
+        self.period_ns, self.latency_ns = period_ns, latency_ns
+        self.reset()
+
+    def reset(self) -> None:
+        self.anchor_ns: int | None = None
+        self.next_index = 0
+
+    def start(self, anchor_ns: int) -> None:
+        self.anchor_ns, self.next_index = anchor_ns, 0
+
+    def due(self, now_ns: int) -> tuple[int, int, int] | None:
+        """(index, t_ns, skipped) of the latest tick due at now_ns, or None when none is; `skipped` due
+        ticks before it are passed over (never computed), instead of being worked through late."""
+        if self.anchor_ns is None or now_ns - self.latency_ns < self.anchor_ns:
+            return None
+        latest = (now_ns - self.latency_ns - self.anchor_ns) // self.period_ns
+        if latest < self.next_index:
+            return None
+        skipped, self.next_index = latest - self.next_index, latest + 1
+        return latest, self.anchor_ns + latest * self.period_ns, skipped
+
+    def wait_ns(self, now_ns: int, most_ns: int) -> int:
+        """How long until the next tick is due, at most `most_ns` (which is also the answer before the
+        schedule starts): a worker that sleeps this long starts each tick on time, even at high rates."""
+        if self.anchor_ns is None:
+            return most_ns
+        return min(most_ns, max(0, self.anchor_ns + self.next_index * self.period_ns + self.latency_ns - now_ns))
+
+
+@dataclass
+class TickStats:
+    """Counters of the node's ticks since start, for /diagnostics."""
+
+    ticks: int = 0  # ticks evaluated
+    invalid: int = 0  # evaluated but skipped: a stale stream or a bad message
+    behind: int = 0  # never evaluated: passed over because the node was behind
+    overruns: int = 0  # ticks whose evaluation took longer than the period
+    overran: bool = False  # the last tick did
+    latency_s: float = 0.0  # newest input stamp -> publish, of the last published tick
+    worst_latency_s: float = 0.0
+    compute_s: float = 0.0  # evaluation time of the last tick
+    worst_compute_s: float = 0.0
+
+    def finished(self, compute_s: float, period_s: float) -> None:
+        self.ticks += 1
+        self.compute_s, self.worst_compute_s = compute_s, max(self.worst_compute_s, compute_s)
+        self.overran = compute_s > period_s
+        self.overruns += self.overran
+
+    def published(self, latency_s: float) -> None:
+        self.latency_s, self.worst_latency_s = latency_s, max(self.worst_latency_s, latency_s)
+
+    def message(self, problems: bool) -> str:
+        if problems:
+            return "skipping ticks"
+        return "overrun: the last tick took longer than the period" if self.overran else "ok"
+
+    def values(self) -> list[tuple[str, str]]:
+        return [("ticks", str(self.ticks)), ("skipped", str(self.invalid)), ("behind", str(self.behind)),
+                ("overruns", str(self.overruns)), ("tick_latency_s", f"{self.latency_s:.3f}"),
+                ("worst_tick_latency_s", f"{self.worst_latency_s:.3f}"), ("compute_s", f"{self.compute_s:.3f}"),
+                ("worst_compute_s", f"{self.worst_compute_s:.3f}")]
+
+
+class ClockWatch:
+    """Jumps of the ROS clock between two readings; an unset sim clock (0) does not count."""
+
+    def __init__(self, threshold_ns: int) -> None:
+        self.threshold_ns = threshold_ns
+        self.last: tuple[int, int] | None = None  # (ros_ns, wall_ns) of the previous reading
+
+    def observe(self, ros_ns: int, wall_ns: int) -> int:
+        """The jump in ns since the previous reading: < 0 back, > 0 forward beyond wall time; 0 if none."""
+        if ros_ns <= 0:
+            return 0
+        last, self.last = self.last, (ros_ns, wall_ns)
+        if last is None:
+            return 0
+        ros_step, wall_step = ros_ns - last[0], wall_ns - last[1]
+        if ros_step < -self.threshold_ns:
+            return ros_step
+        return ros_step - wall_step if ros_step - wall_step > self.threshold_ns else 0
+
+
+def choose_transport(base: str, published: Mapping[str, Iterable[str]]) -> str | None:
+    """"raw" if TOPIC is published as Image (also when TOPIC/compressed is), else "compressed" if
+    TOPIC/compressed is published as CompressedImage, else None (nothing yet). `published` maps topic
+    names to their types, as rclpy's get_topic_names_and_types gives them."""
+    for transport, (suffix, msgtype) in TRANSPORTS.items():
+        if msgtype in published.get(base + suffix, ()):
+            return transport
+    return None
+
+
+def image_topics(graph: Iterable[tuple[str, Iterable[str]]], count_publishers: Callable[[str], int]) -> list[str]:
+    """'TOPIC [Type]' of every image-like topic in the graph that has a publisher, for the node's waiting
+    message (`graph` as rclpy's get_topic_names_and_types gives it)."""
+    names = {IMAGE: "Image", COMPRESSED_IMAGE: "CompressedImage"}
+    return [f"{topic} [{names[t]}]" for topic, types in sorted(graph) for t in types
+            if t in names and count_publishers(topic)]
