@@ -5,8 +5,8 @@ share of wall time per stage.
 Runs the functions `arm annotate` runs: pipeline.cache.read_encoded (seek, JPEG decode and resize
 in a decode thread, overlapping Engine.encode chunk by chunk), then the MIMO or causal predictions.
 Decode overlaps encode, so its share is what it adds to the wall time: the read_encoded time less
-the time the same frames take to encode alone (measured in the same run); encode's share is that
-encoder-only time. On a shared machine the absolute figures are noisy; shares and ratios within a
+the time the same frames take to encode alone, in the same chunks (measured in the same run);
+encode's share is that encoder-only time. On a shared machine the absolute figures are noisy; shares and ratios within a
 run are what counts.
 
     .venv/bin/python bench/annotate_bench.py [--bags 3] [--threads 2] [--device cuda]
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from model_bench import PRESET, Row, bag_set, make_engine, print_machine  # noqa: E402
+from model_bench import PRESET, Row, bag_set, make_engine, print_machine, time_encoder  # noqa: E402
 
 from arm_ros.core.presets import load_preset  # noqa: E402
 from arm_ros.core.sampling import Sampling  # noqa: E402
@@ -43,12 +43,9 @@ def run(engine: Engine, bags: list[Path], mode: str) -> dict[str, float]:
         for steps, feats in done:
             causal_predictions(engine, feats, steps, opts)
     t2 = time.perf_counter()
-    images = np.concatenate([steps.images for steps, _ in done])
-    t3 = time.perf_counter()
-    engine.encode(images)  # the same frames, encoder only
-    t_enc = time.perf_counter() - t3
+    t_enc = time_encoder(engine, np.concatenate([steps.images for steps, _ in done]))  # the same frames, alone
     total = t2 - t0
-    return {"n": len(images), "total": total, "decode": max(0.0, (t1 - t0) - t_enc) / total,
+    return {"n": sum(len(steps) for steps, _ in done), "total": total, "decode": max(0.0, (t1 - t0) - t_enc) / total,
             "encode": min(t_enc, t1 - t0) / total, "aggregate": (t2 - t1) / total}
 
 

@@ -8,7 +8,8 @@ counts two operations per multiply-accumulate: the fractions printed are the iss
 comparable across machines, and understate the true fraction of peak by up to 2x.)
 
 Then, per encoder x backend x precision:
-- encoder only: Engine.encode on decoded frames (batches of 64 steps): images/s, samples/s (one
+- encoder only: Engine.encode on decoded frames, in the chunks `arm annotate` hands it (8 steps;
+  64 for torch.compile, which pads every batch to 64): images/s, samples/s (one
   sample = one 1 Hz step = 3 camera images) and the fraction of the bf16 roofline;
 - end to end: `arm annotate`'s per-bag path (pipeline.cache.read_encoded: seek, JPEG decode and
   resize in a decode thread overlapping the encoder) plus the MIMO aggregator, on 3 x 65 s bags
@@ -44,8 +45,8 @@ from arm_ros.model.checkpoint import save_checkpoint  # noqa: E402
 from arm_ros.model.config import ModelConfig  # noqa: E402
 from arm_ros.model.network import ArmModel  # noqa: E402
 from arm_ros.pipeline.backends import FLAGS, calibration_steps, cpu_info  # noqa: E402
-from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, read_steps  # noqa: E402
-from arm_ros.pipeline.engine import Engine  # noqa: E402
+from arm_ros.pipeline.cache import STREAM_CHUNK, EpisodeSteps, read_encoded, read_steps  # noqa: E402
+from arm_ros.pipeline.engine import ENCODE_BATCH, Engine  # noqa: E402
 from arm_ros.testing.clip_random import save_random_clip  # noqa: E402
 
 VIT_B32_GFLOP = 4.4  # per 224 px image, as the issue counts it
@@ -130,9 +131,12 @@ def make_engine(row: Row, device: str, bags: list[Path]) -> Engine:
 
 
 def time_encoder(engine: Engine, images: np.ndarray) -> float:
-    """Seconds for Engine.encode over `images`."""
+    """Seconds for Engine.encode over `images`, in the chunks read_encoded hands it (batch size matters:
+    on a CPU, small batches keep the activations in cache)."""
+    chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
     t0 = time.perf_counter()
-    engine.encode(images)
+    for k in range(0, len(images), chunk):
+        engine.encode(images[k:k + chunk])
     return time.perf_counter() - t0
 
 

@@ -124,6 +124,8 @@ def summary(encoder: str, listen: Listener, rss: list[tuple[float, float]], elap
             "rss": float(np.nanmax(mb)), "growth": 100 * (np.nanmedian(last) / np.nanmedian(first) - 1),
             "behind": listen.ticks.get("behind", "?"), "overruns": listen.ticks.get("overruns", "?"),
             "compute": 1e3 * float(listen.ticks.get("worst_compute_s", "nan")),
+            "trace": [float(np.nanmedian(mb[(t >= m * 60) & (t < m * 60 + 60)]))
+                      for m in range(0, int(elapsed // 60), 5)],
             "seconds": elapsed}
 
 
@@ -151,6 +153,10 @@ def main() -> None:
         print(f"{r['encoder']:8} {r['seconds']:8.0f} {r['ticks']:6d} {r['missed']:7d} {r['behind']:>7} "
               f"{r['overruns']:>9} {r['p50']:7.1f} {r['p95']:7.1f} {r['p99']:7.1f} {r['compute']:15.1f} "
               f"{r['rss']:7.0f} {r['growth']:7.1f}")
+    for r in rows:
+        if len(r["trace"]) > 1:  # a soak: RSS (median MB over a minute) every 5 minutes
+            trace = ", ".join(f"{5 * k}: {mb:.0f}" for k, mb in enumerate(r["trace"]))
+            print(f"{r['encoder']} RSS MB at minute {trace}")
 
 
 if __name__ == "__main__":

@@ -235,8 +235,8 @@ def test_camera_that_stops_for_3_s_skips_ticks_then_starts_a_new_window(robot):
     last, back = robot.sent["high"][n_stopped - 1], robot.sent["high"][n_stopped]
     stamps = [stamp_ns(r.header.stamp) for r in rewards]
     assert not [s for s in stamps if last + NS // 2 < s < back], "nothing published with a stale frame"
-    before = [r for r, s in zip(rewards, stamps) if s <= last]
-    after = [r for r, s in zip(rewards, stamps) if s >= back]
+    before = [r for r, s in zip(rewards, stamps, strict=True) if s <= last]
+    after = [r for r, s in zip(rewards, stamps, strict=True) if s >= back]
     assert len(before) >= 4 and len(after) >= 3, (len(before), len(after), log)
     assert max(len(r.window_stamps) for r in before) == 5
     assert [len(r.window_stamps) for r in after[:3]] == [1, 2, 3], "the first tick after the gap starts a window"

@@ -142,7 +142,8 @@ def test_feature_augmentation_drops_whole_cameras():
     from arm_ros.training.train import augment_features
 
     feats = torch.ones(2, 6, 3 * 4)
-    out = augment_features(feats, 3, TrainConfig(feature_noise=0.0, camera_dropout=0.5), torch.Generator().manual_seed(0))
+    tc = TrainConfig(feature_noise=0.0, camera_dropout=0.5)
+    out = augment_features(feats, 3, tc, torch.Generator().manual_seed(0))
     blocks = out.reshape(2, 6, 3, 4)
     assert ((blocks == 0).all(-1) | (blocks == 1).all(-1)).all()  # a camera is kept or dropped as a whole
     assert 0 < (blocks == 0).all(-1).float().mean() < 1

@@ -65,7 +65,7 @@ class ModelConfig:
         if not out and self.d_model % self.n_heads:
             out.append(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if not out and self.cnn_width % 8:
-            out.append(f"cnn_width must be a multiple of 8 (the encoder's GroupNorm has 8 groups), got {self.cnn_width}")
+            out.append(f"cnn_width must be a multiple of 8 (the encoder's GroupNorm groups), got {self.cnn_width}")
         out += self._range_problems()
         return out
 

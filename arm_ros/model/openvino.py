@@ -33,6 +33,7 @@ import logging
 import os
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,10 +123,25 @@ def export_tower(encoder: ClipEncoder, image_size: tuple[int, int]):
 
     w, h = image_size
     tower = VisionTower(encoder).eval()
-    with torch.no_grad(), warnings.catch_warnings():
+    with torch.no_grad(), warnings.catch_warnings(), _root_logger_kept():
         warnings.simplefilter("ignore")  # tracing warns about Python control flow in transformers' CLIP
-        return ov.convert_model(tower, example_input=torch.zeros((1, h, w, 3), dtype=torch.uint8),
-                                input=[(-1, h, w, 3)])
+        try:
+            return ov.convert_model(tower, example_input=torch.zeros((1, h, w, 3), dtype=torch.uint8),
+                                    input=[(-1, h, w, 3)])
+        except Exception as exc:  # the converter raises many types
+            raise ArmError(f"OpenVINO cannot convert the CLIP vision tower ({str(exc).splitlines()[0]})") from None
+
+
+@contextlib.contextmanager
+def _root_logger_kept() -> Iterator[None]:
+    """OpenVINO's converter sets the root logger to ERROR while it runs and leaves it so when it fails."""
+    root = logging.getLogger()
+    level, handlers, filters = root.level, list(root.handlers), list(root.filters)
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+        root.handlers, root.filters = handlers, filters
 
 
 def quantize_tower(model, frames: np.ndarray, frames_per_item: int):
@@ -164,6 +180,7 @@ def ensure_fp32_ir(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
 def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[int, int], frames: np.ndarray,
                    frames_per_item: int, source: list[str]) -> Path:
     """Quantise the tower on `frames` and store it (replacing an earlier calibration)."""
+    import nncf
     import openvino as ov
 
     if len(frames) == 0:
@@ -171,8 +188,6 @@ def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
     t0 = time.perf_counter()
     model = ov.Core().read_model(ensure_fp32_ir(cache, encoder, image_size))
     quantized = quantize_tower(model, frames, frames_per_item)
-    import nncf
-
     path = save_ir(quantized, cache.ir_dir("int8"), {
         "precision": "int8", "nncf": nncf.__version__, "calibration_frames": len(frames), "source": source,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})

@@ -231,10 +231,6 @@ class OpenVinoEncoder:
         return self.tower(images.reshape(n * images.shape[1], *images.shape[2:])).reshape(n, -1)
 
 
-class NoCalibration(ArmError):
-    """int8 was asked for, but no calibrated graph is cached and no frames were given to make one."""
-
-
 def _clip_cache(engine: Engine, checkpoint: Path) -> TowerCache:
     cfg = engine.cfg
     if cfg.encoder != "clip":
@@ -267,20 +263,20 @@ def _check_not_blank(user: UserSteps) -> None:
     spread = user.images.reshape(len(user.images), -1).std(axis=1)
     blank = int((spread < BLANK_STD).sum())
     if blank > len(spread) // 2:
-        raise NoCalibration(f"{', '.join(user.sources)}: {blank} of {len(spread)} calibration steps are blank (pixel std "
+        raise ArmError(f"{', '.join(user.sources)}: {blank} of {len(spread)} calibration steps are blank (pixel std "
                        f"< {BLANK_STD}/255: a covered or stalled camera?); calibrate on frames of the task")
 
 
 def try_precision(engine: Engine, checkpoint: str | Path, precision: str, *, user: UserSteps | None = None,
                   threads: int | None = None) -> tuple[OpenVinoEncoder, GateResult]:
     """The tower at `precision` (exported, or calibrated on `user`, first if not cached) and its gate
-    result. Raises NoCalibration for int8 when nothing is cached and there are no user steps."""
+    result. Raises ArmError for int8 when nothing is cached and there are no user steps."""
     checkpoint = Path(checkpoint)
     cache = _clip_cache(engine, checkpoint)
     if precision == "int8" and not cache.ir("int8").is_file():
         if user is None:
-            raise NoCalibration(f"no int8 calibration cached in {cache.root} for this CLIP and OpenVINO "
-                                f"{ov_version()} (run `arm calibrate BAGS --model {checkpoint}`)")
+            raise ArmError(f"no int8 calibration cached in {cache.root} for this CLIP and OpenVINO "
+                           f"{ov_version()} (run `arm calibrate BAGS --model {checkpoint}`)")
         calibrate(engine, checkpoint, user)
     ir = cache.ir("int8") if precision == "int8" else \
         ensure_fp32_ir(cache, engine.model.encoder, tuple(engine.cfg.image_size))
@@ -306,7 +302,7 @@ def load_openvino(engine: Engine, checkpoint: str | Path, precision: str, *, cal
         next_label = "torch fp32" if after == "torch" else f"openvino {after}"
         try:
             encoder, result = try_precision(engine, checkpoint, p, user=user, threads=threads)
-        except NoCalibration as exc:
+        except ArmError as exc:  # no calibration, blank frames, a graph OpenVINO cannot convert or compile
             notes.append(f"{exc}; using {next_label}")
             log.warning("%s", notes[-1])
             continue

@@ -304,7 +304,7 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
     opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * tc.epochs)
     result, best = TrainResult(model), math.inf
     meta = {"train_episodes": [str(e.bag) for e in train_eps], "val_episodes": [str(e.bag) for e in val_eps],
-            "train": {k: v for k, v in tc.__dict__.items()}}
+            "train": dict(tc.__dict__)}
     for epoch in range(tc.epochs):
         losses, seconds, cpu = run_epoch(model, train_eps, tc, opt, sched, gen, f"epoch {epoch + 1}/{tc.epochs}")
         result.optimizer_steps += len(losses)
