@@ -163,28 +163,30 @@ def rows_for(device: str, compile_rows: bool) -> list[Row]:
 
 
 def measure(rows: list[Row], device: str, bags: list[Path], bf16_tflops: float, repeats: int) -> dict[Row, dict]:
-    """Per row, the best of `repeats` encoder-only and end-to-end passes (taken in turn, after a warm-up
-    batch): on a shared machine the best pass is the one least disturbed by the others."""
-    images = {}
-    results = {}
+    """Every row's engine is built first; then `repeats` rounds time each row in turn (encoder only, then
+    end to end), and each row keeps its best pass: on a shared machine, the passes least disturbed by
+    others, spread over the whole run rather than bunched in one stretch of it."""
+    engines = {row: make_engine(row, device, bags) for row in rows}
+    images = {size: decoded(bags, size) for size in {tuple(e.cfg.image_size) for e in engines.values()}}
+    best: dict[Row, list[float]] = {row: [float("inf"), float("inf")] for row in rows}
+    for engine in engines.values():
+        engine.encode(images[tuple(engine.cfg.image_size)][:64])  # warm-up (and torch.compile's compilation)
+    for _ in range(repeats):
+        for row, engine in engines.items():
+            frames = images[tuple(engine.cfg.image_size)]
+            best[row] = [min(best[row][0], time_encoder(engine, frames)),
+                         min(best[row][1], time_end_to_end(engine, bags))]
     print(f"{'encoder':7} {'backend':8} {'precision':14} {'images/s':>9} {'samples/s':>10} {'roofline':>9} "
           f"{'e2e samples/s':>14} {'e2e/encoder':>12}")
-    for row in rows:
-        engine = make_engine(row, device, bags)
-        size = tuple(engine.cfg.image_size)
-        images.setdefault(size, decoded(bags, size))
-        n = len(images[size])
-        engine.encode(images[size][:64])  # warm-up (and torch.compile's compilation)
-        t_enc, t_e2e = (min(ts) for ts in zip(*[(time_encoder(engine, images[size]), time_end_to_end(engine, bags))
-                                                for _ in range(repeats)]))
-        r = {"precision": engine.precision, "images_s": 3 * n / t_enc, "samples_s": n / t_enc, "e2e": n / t_e2e}
-        r["roofline"] = r["images_s"] * VIT_B32_GFLOP / (bf16_tflops * 1e3) if row.encoder == "clip" else None
-        results[row] = r
+    results = {}
+    for row, engine in engines.items():
+        n = len(images[tuple(engine.cfg.image_size)])
+        r = results[row] = {"precision": engine.precision, "images_s": 3 * n / best[row][0],
+                            "samples_s": n / best[row][0], "e2e": n / best[row][1]}
+        roofline = f"{r['images_s'] * VIT_B32_GFLOP / (bf16_tflops * 1e3):.2f}" if row.encoder == "clip" else "-"
         label = row.label if row.precision != "auto" else f"auto -> {engine.precision}"
-        roofline = "-" if r["roofline"] is None else f"{r['roofline']:.2f}"
         print(f"{row.encoder:7} {row.backend:8} {label:14} {r['images_s']:9.1f} {r['samples_s']:10.1f} "
               f"{roofline:>9} {r['e2e']:14.1f} {r['e2e'] / r['samples_s']:12.2f}")
-        del engine
     return results
 
 
@@ -213,7 +215,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    parser.add_argument("--repeats", type=int, default=2, help="passes per row; the best is kept (default: 2)")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds over the rows; each keeps its best (default: 3)")
     parser.add_argument("--only", nargs="+", default=None, metavar="ENCODER:BACKEND:PRECISION",
                         help="rows to run, e.g. clip:openvino:auto clip:torch:bf16+compile (default: all)")
     args = parser.parse_args()
@@ -224,7 +226,7 @@ def main() -> None:
     if args.only:
         rows = [r for r in rows if r.key in args.only]
     print(f"{len(bags)} bags x 66 steps x 3 cameras (640x480 JPEG); {args.threads} threads; best of {args.repeats} "
-          f"passes; load average {os.getloadavg()[0]:.1f} at the start")
+          f"rounds; load average {os.getloadavg()[0]:.1f} at the start")
     print_targets(measure(rows, args.device, bags, bf16, args.repeats), bf16)
 
 
