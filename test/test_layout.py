@@ -10,7 +10,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "arm_ros"
 ROS_FREE = ("core", "io", "model", "pipeline", "training", "labeler")
 ROS_ADAPTERS = ("nodes", "cli")  # the only rooms that may talk to ROS
 ROS_MODULES = {"rclpy", "arm_ros_msgs", "sensor_msgs", "std_msgs", "std_srvs", "builtin_interfaces",
-               "diagnostic_msgs", "rosgraph_msgs", "lifecycle_msgs"}
+               "diagnostic_msgs", "rosgraph_msgs", "lifecycle_msgs", "rcl_interfaces"}
 MAX_FUNCTION_LINES = 60
 
 
