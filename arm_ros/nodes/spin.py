@@ -8,7 +8,6 @@ participant can leave shared-memory segments behind that disturb the next ones o
 """
 from __future__ import annotations
 
-import ctypes
 import signal
 import sys
 import threading
@@ -24,27 +23,12 @@ from rclpy.utilities import remove_ros_args
 from arm_ros.core.errors import ArmError
 from arm_ros.nodes.ros_env import configure_dds
 
-M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
-MMAP_THRESHOLD = 128 * 1024  # glibc's initial value
-
-
-def keep_large_blocks_mapped() -> None:
-    """Fix glibc's mmap threshold. glibc raises it each time a large block is freed; from then on
-    camera frames (~1 MB each, tens per second) are carved from the heap, freed in another order than
-    allocated, and fragment it, so RSS creeps up over hours. With a fixed threshold every frame-sized
-    block is its own mapping, returned to the OS when freed. A no-op without glibc."""
-    try:
-        ctypes.CDLL("libc.so.6").mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
-    except (OSError, AttributeError):
-        pass
-
 
 def spin_node(make: Callable[[], Node], name: str, args: list[str] | None = None, usage: str | None = None) -> None:
     if usage and {"-h", "--help"} & set(remove_ros_args(sys.argv if args is None else args)[1:]):
         print(usage)
         return
     configure_dds()
-    keep_large_blocks_mapped()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
