@@ -162,7 +162,7 @@ def rows_for(device: str, compile_rows: bool) -> list[Row]:
     return rows + [Row("clip", "openvino", p) for p in ("fp32", "bf16", "int8", "auto")]
 
 
-def measure(rows: list[Row], device: str, bags: list[Path], bf16_tflops: float, repeats: int) -> dict[Row, dict]:
+def measure(rows: list[Row], device: str, bags: list[Path], repeats: int) -> dict[Row, dict]:
     """Every row's engine is built first; then `repeats` rounds time each row in turn (encoder only, then
     end to end), and each row keeps its best pass: on a shared machine, the passes least disturbed by
     others, spread over the whole run rather than bunched in one stretch of it."""
@@ -176,18 +176,22 @@ def measure(rows: list[Row], device: str, bags: list[Path], bf16_tflops: float, 
             frames = images[tuple(engine.cfg.image_size)]
             best[row] = [min(best[row][0], time_encoder(engine, frames)),
                          min(best[row][1], time_end_to_end(engine, bags))]
-    print(f"{'encoder':7} {'backend':8} {'precision':14} {'images/s':>9} {'samples/s':>10} {'roofline':>9} "
-          f"{'e2e samples/s':>14} {'e2e/encoder':>12}")
     results = {}
     for row, engine in engines.items():
         n = len(images[tuple(engine.cfg.image_size)])
-        r = results[row] = {"precision": engine.precision, "images_s": 3 * n / best[row][0],
-                            "samples_s": n / best[row][0], "e2e": n / best[row][1]}
+        results[row] = {"precision": engine.precision, "images_s": 3 * n / best[row][0],
+                        "samples_s": n / best[row][0], "e2e": n / best[row][1]}
+    return results
+
+
+def print_table(results: dict[Row, dict], bf16_tflops: float) -> None:
+    print(f"{'encoder':7} {'backend':8} {'precision':14} {'images/s':>9} {'samples/s':>10} {'roofline':>9} "
+          f"{'e2e samples/s':>14} {'e2e/encoder':>12}")
+    for row, r in results.items():
         roofline = f"{r['images_s'] * VIT_B32_GFLOP / (bf16_tflops * 1e3):.2f}" if row.encoder == "clip" else "-"
-        label = row.label if row.precision != "auto" else f"auto -> {engine.precision}"
+        label = row.label if row.precision != "auto" else f"auto -> {r['precision']}"
         print(f"{row.encoder:7} {row.backend:8} {label:14} {r['images_s']:9.1f} {r['samples_s']:10.1f} "
               f"{roofline:>9} {r['e2e']:14.1f} {r['e2e'] / r['samples_s']:12.2f}")
-    return results
 
 
 def print_targets(results: dict[Row, dict], bf16_tflops: float) -> None:
@@ -227,7 +231,12 @@ def main() -> None:
         rows = [r for r in rows if r.key in args.only]
     print(f"{len(bags)} bags x 66 steps x 3 cameras (640x480 JPEG); {args.threads} threads; best of {args.repeats} "
           f"rounds; load average {os.getloadavg()[0]:.1f} at the start")
-    print_targets(measure(rows, args.device, bags, bf16, args.repeats), bf16)
+    results = measure(rows, args.device, bags, args.repeats)
+    again = matmul_tflops(torch.bfloat16, args.device)  # the peak, too, is measured when least disturbed
+    print(f"bf16 matmul again after the rows: {again:.2f} TFLOP/s; the roofline uses the higher, "
+          f"{max(bf16, again):.2f} ({max(bf16, again) * 1e3 / VIT_B32_GFLOP:.0f} images/s)")
+    print_table(results, max(bf16, again))
+    print_targets(results, max(bf16, again))
 
 
 if __name__ == "__main__":
