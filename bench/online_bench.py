@@ -133,7 +133,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--minutes", type=float, default=5.0, help="length of each encoder's run (30: the soak)")
     parser.add_argument("--encoders", nargs="+", default=["cnn", "clip"])
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=0,
+                        help="the node's `threads` parameter (default 0: the node's own default, all cores but one)")
     parser.add_argument("--clip-params", nargs="+", default=["precision:=bf16"], metavar="NAME:=VALUE",
                         help="node parameters of the clip run (default: precision:=bf16; the OpenVINO backend: "
                              "encoder_backend:=openvino precision:=auto, after `arm calibrate` for int8)")
@@ -146,7 +147,8 @@ def main() -> None:
     rclpy.shutdown()
     print(f"CPU {name} x {os.cpu_count()}; flags {' '.join(f for f in FLAGS if f in flags) or 'none of ' + str(FLAGS)}")
     print(f"reward_node, 3 x 640x480 rgb8 @ 30 Hz + 2 x JointState @ 50 Hz from another process, "
-          f"{args.threads} torch threads, {'one core busy with a hog' if args.hog else 'no hog'}")
+          f"threads:={args.threads} ({'all cores but one' if args.threads == 0 else 'as given'}), "
+          f"{'one core busy with a hog' if args.hog else 'no hog'}")
     print(f"{'encoder':8} {'seconds':>8} {'ticks':>6} {'missed':>7} {'behind':>7} {'overruns':>9} {'p50 ms':>7} "
           f"{'p95 ms':>7} {'p99 ms':>7} {'max compute ms':>15} {'RSS MB':>7} {'RSS +%':>7}")
     for r in rows:

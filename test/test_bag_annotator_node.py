@@ -40,3 +40,14 @@ def test_node_rejects_empty_paths(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "arm_ros.nodes.bag_annotator", "--ros-args",
                            "-p", "paths:=['']", "-p", f"out:={tmp_path}"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
+
+
+def test_node_refuses_a_bad_parameter_in_one_line(tmp_path):
+    """An out-of-range parameter (horizon >= 1) stops the node with one line naming it, no traceback."""
+    proc = subprocess.run([sys.executable, "-m", "arm_ros.nodes.bag_annotator", "--ros-args",
+                           "-p", f"paths:=['{tmp_path}']", "-p", f"out:={tmp_path / 'out'}", "-p", "horizon:=0"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "horizon" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "out").exists()

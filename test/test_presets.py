@@ -53,7 +53,7 @@ STATE14 = "state: [{topic: /js, indices: [0,1,2,3,4,5,6,7,8,9,10,11,12,13]}]\n"
         (CAMS + STATE14 + "leader: /master/joint_left\n",
          "leader: expected a list of topic names, found '/master/joint_left' (str)"),
         # unknown keys are refused with the known ones, at every level
-        ("camera: {}\n" + STATE14, "unknown key 'camera'; known keys: name, cameras, state, leader, transport"),
+        ("camera: {}\n" + STATE14, "unknown key 'camera'; known keys: name, cameras, state, leader"),
         ("cameras: {high: /a, left_wrist: /b, right_wrist: /c, front: /d}\n" + STATE14,
          "cameras: unknown key 'front'; known keys: high, left_wrist, right_wrist"),
         (CAMS + "state: [{topic: /js, index: [0]}]\n", "state[0]: unknown key 'index'; known keys: topic, names"),
@@ -68,8 +68,8 @@ STATE14 = "state: [{topic: /js, indices: [0,1,2,3,4,5,6,7,8,9,10,11,12,13]}]\n"
          "state[0].indices: expected distinct joint indices, found 12 twice"),
         (CAMS + "state: [{topic: /js, indices: [0,1,2,3,4,5,6,7,8,9,10,11,12,true]}]\n",
          "state[0].indices[13]: expected a joint index (an integer >= 0), found True (bool)"),
-        (CAMS + STATE14 + "transport: fast\n", "transport: expected one of raw, compressed"),
-        (CAMS + STATE14 + "transport: {high: jpeg}\n", "transport.high: expected one of raw, compressed, found 'jpeg'"),
+        # the camera transport is the node's `transport` parameter, not the preset's
+        (CAMS + STATE14 + "transport: raw\n", "unknown key 'transport'; known keys: name, cameras, state, leader"),
         ("", "expected a mapping with 'cameras' and 'state', found None (null)"),
         ("cameras: [\n", "cannot read preset"),
     ],
@@ -83,9 +83,8 @@ def test_bad_user_yaml_names_file_key_expected_and_found(tmp_path: Path, body: s
     assert text.startswith(f"{path}: ") and message in text and "\n" not in text
 
 
-def test_transport_per_camera_and_leader_list(tmp_path: Path):
+def test_leader_list_and_name(tmp_path: Path):
     path = tmp_path / "mine.yaml"
-    path.write_text(CAMS + STATE14 + "transport: {left_wrist: compressed}\nleader: [/l1, /l2]\nname: robot\n")
+    path.write_text(CAMS + STATE14 + "leader: [/l1, /l2]\nname: robot\n")
     preset = load_preset(path)
-    assert preset.transport == {"high": "raw", "left_wrist": "compressed", "right_wrist": "raw"}
     assert preset.leader == ("/l1", "/l2") and preset.name == "robot"

@@ -1,6 +1,7 @@
 """The ALOHA sim recorder: scripted variants succeed or fail as designed, bags read back through the
 trossen_aloha preset, and the ground truth lines up with the reader's ticks."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import pytest
 from arm_ros.cli import main
 from arm_ros.core.labels import labels_from_progress
 from arm_ros.io import EpisodeReader
-from arm_ros.sim.record import EpisodeSpec, record_episode
+from arm_ros.sim.record import EpisodeSpec, plan, record_episode
 from arm_ros.sim.scene import model_path
 
 EXPECTED_SUCCESS = {"success": True, "drop": False, "regrasp": True, "stall": True, "miss": False}
@@ -107,3 +108,59 @@ def test_moved_rig_moves_every_camera_and_nothing_else(tmp_path, trossen):
         assert diff.mean() > 10, cam
     with pytest.raises(ValueError, match="unknown rig 'tilted'"):
         model_path("tilted")
+
+
+def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One episode's physics without renders or a bag, as `record_episode` steps it: the dense
+    progress, the contact flags (left, right, table) and the cube's position per control step."""
+    from gym_aloha.tasks.sim import BOX_POSE
+    from gym_aloha.utils import sample_box_pose
+
+    from arm_ros.sim import script
+    from arm_ros.sim.ik import ArmIK
+    from arm_ros.sim.record import _action, _make_env, _timelines
+    from arm_ros.sim.truth import contact_flags, dense_progress
+
+    env, dt = _make_env(spec.rig)
+    BOX_POSE[0] = sample_box_pose(spec.seed)
+    env.reset()
+    physics = env.physics
+    ik = ArmIK(physics.model.ptr)
+    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
+                                     physics.data.qpos.copy())
+    n_steps = int(round(max(t.end_t for t in timelines.values()) / dt))
+    flags, cube, grip = [], [], []
+    for step in range(n_steps + 1):
+        qpos = physics.data.qpos.copy()
+        box = physics.named.data.qpos["red_box_joint"]
+        state = {"cube": box[:3].copy(), "cube_yaw": script.cube_yaw(box[3:7])}
+        flags.append(contact_flags(physics))
+        cube.append(state["cube"])
+        grip.append(ik.site_pose(qpos, 1)[0])
+        if step == n_steps:
+            break
+        env.step(_action(timelines, commands, ik, qpos, state, step * dt))
+    flags, cube = np.array(flags), np.array(cube)
+    return dense_progress(flags, cube, np.array(grip)), flags, cube
+
+
+# The README's cold-start seeds whose earlier miss (grip site 4.5-7 cm from the cube) caught the cube
+# by its edge and carried it (804, 809, 819), and a few others; ARM_SIM_WIDE=1 runs every seed of
+# the cold-start check (700-739, 800-829) and more, each as a miss.
+MISS_SEEDS = [3, 729, 804, 809, 819]
+if os.environ.get("ARM_SIM_WIDE"):
+    MISS_SEEDS = [*range(700, 740), *range(800, 830), *range(0, 30), *range(900, 910)]
+
+
+@pytest.mark.parametrize("seed", MISS_SEEDS)
+def test_miss_never_touches_the_cube(seed):
+    """The miss variant closes beside the cube and never grasps, pushes or lifts it, at the
+    cold-start check's slowdowns (2.7-3.3): the right fingers never touch the cube, the cube stays
+    where it settled, and the dense progress stays in the reach stage (below 0.35, a touch)."""
+    spec = plan(1, seed, ["miss"], (2.7, 3.3), rig="default")[0]
+    progress, flags, cube = simulate_truth(spec)
+    settled = cube[50:]  # the cube is spawned 3 cm above the table and falls in the first steps
+    assert not flags[:, 1].any(), "the right gripper touched the cube"
+    assert np.abs(settled - settled[0]).max() < 0.002
+    assert progress.max() < 0.35
+    assert progress[-1] < progress.max()  # the empty lift goes away from the cube: a regression

@@ -266,14 +266,25 @@ def test_model_id_covers_the_config(tmp_path):
     assert model_id(copy) != model_id(bundled)
 
 
-def test_part_key_covers_precision(tmp_path, episode):
+def test_part_key_covers_precision_preset_and_code_version(tmp_path, episode, monkeypatch):
+    """A finished bag's part is reused only for the same precision, preset and annotation code."""
+    from dataclasses import replace
+
+    from arm_ros.core.presets import load_preset
     from arm_ros.core.sampling import Sampling
-    from arm_ros.pipeline.annotate import AnnotateOptions, _part_key
+    from arm_ros.pipeline import annotate
     from arm_ros.pipeline.engine import Engine
 
-    keys = {_part_key(episode, Engine(resolve_model(None), precision=p), AnnotateOptions(), Sampling())
-            for p in ("fp32", "bf16")}
+    preset = load_preset()
+    engines = {p: Engine(resolve_model(None), precision=p) for p in ("fp32", "bf16")}
+    opts, sampling = annotate.AnnotateOptions(), Sampling()
+    keys = {annotate._part_key(episode, engines[p], preset, opts, sampling) for p in engines}
     assert len(keys) == 2
+    fp32 = annotate._part_key(episode, engines["fp32"], preset, opts, sampling)
+    other = replace(preset, leader=("/elsewhere",), cameras={**preset.cameras, "high": "/other/high"})
+    assert annotate._part_key(episode, engines["fp32"], other, opts, sampling) != fp32
+    monkeypatch.setattr(annotate, "PART_VERSION", annotate.PART_VERSION + 1)
+    assert annotate._part_key(episode, engines["fp32"], preset, opts, sampling) != fp32
 
 
 def test_a_checkpoint_of_the_wrong_kind_is_refused(tmp_path):

@@ -36,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="camera placement: default (the sample bags' and the bundled model's), or moved "
                           "(every camera elsewhere, for cold-start checks) (default: default)")
     rec.add_argument("--workers", type=int, default=2, help="parallel sim processes (default: 2)")
+    rec.add_argument("--policy-data", action="store_true",
+                     help="also write <episode>.policy.npz: joint state, cube pose and action per control step, "
+                          "for policy training (docs/awbc_experiment.md)")
     rec.set_defaults(handler=cmd_sim_record)
 
 
@@ -53,7 +56,8 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
         raise ArmError(f"seeds {args.seed_start}..{args.seed_start + args.episodes - 1} reach {EVAL_SEED_START}+, "
                        "which are kept for external evaluation; pass --eval-seeds to use them")
     specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), camera_hz=args.camera_hz,
-                 width=args.width, height=args.height, image_format=args.format, rig=args.rig)
+                 width=args.width, height=args.height, image_format=args.format, rig=args.rig,
+                 policy_data=args.policy_data)
     rows = []
     for summary in tqdm(record_all(specs, args.out, args.workers), total=len(specs), unit="episode",
                         desc="recording", file=sys.stderr):

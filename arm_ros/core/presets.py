@@ -39,9 +39,6 @@ class Preset:
     cameras: dict[str, str]  # camera name (CAMERAS) -> base topic
     state: tuple[StateSource, ...]  # left arm first, then right arm
     leader: tuple[str, ...] = field(default=())  # leader-arm JointState topics (takeover detection)
-    # what the live node subscribes to per camera: "raw" (TOPIC, Image) or "compressed"
-    # (TOPIC/compressed, CompressedImage); bag readers take whichever the recording has
-    transport: dict[str, str] = field(default_factory=lambda: dict.fromkeys(CAMERAS, "raw"))
 
     @property
     def camera_topics(self) -> list[str]:
@@ -74,9 +71,8 @@ def load_preset(name_or_path: str | Path = DEFAULT_PRESET) -> Preset:
 
 
 # -- the schema: every key a preset file may have, and what each must hold ---------------------
-PRESET_KEYS = ("name", "cameras", "state", "leader", "transport")
+PRESET_KEYS = ("name", "cameras", "state", "leader")
 STATE_KEYS = ("topic", "names", "indices")
-TRANSPORTS = ("raw", "compressed")
 _MISSING = object()
 
 
@@ -166,21 +162,6 @@ def _cameras(check: _Schema, value: object) -> dict[str, str]:
             for c in CAMERAS}
 
 
-def _transport(check: _Schema, value: object) -> dict[str, str]:
-    expected = f"one of {', '.join(TRANSPORTS)}"
-    if value is None or value is _MISSING:
-        return dict.fromkeys(CAMERAS, "raw")
-    if isinstance(value, str):
-        if value not in TRANSPORTS:
-            check.fail("transport", f"{expected} (or a mapping of cameras to it)", value)
-        return dict.fromkeys(CAMERAS, value)
-    value = check.mapping(value, "transport", CAMERAS, f"{expected}, or a mapping of cameras to it")
-    for cam, mode in value.items():
-        if mode not in TRANSPORTS:
-            check.fail(f"transport.{cam}", expected, mode)
-    return {c: value.get(c, "raw") for c in CAMERAS}
-
-
 def parse_preset(data: object, source: str = "<preset>") -> Preset:
     """Check a preset's YAML against the schema above and build the typed Preset."""
     check = _Schema(source)
@@ -201,5 +182,4 @@ def parse_preset(data: object, source: str = "<preset>") -> Preset:
         cameras=cameras,
         state=sources,
         leader=check.topics(data.get("leader", _MISSING), "leader"),
-        transport=_transport(check, data.get("transport", _MISSING)),
     )

@@ -14,6 +14,7 @@ import sys
 import rclpy
 from arm_ros_msgs.msg import ArmReward
 from rclpy.duration import Duration
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
 from arm_ros.core.errors import ArmError
@@ -29,7 +30,6 @@ from arm_ros.pipeline.annotate import (
     reward_messages,
 )
 from arm_ros.pipeline.engine import Engine
-
 
 PARAMS = [
     Param("paths", [], "bag directories, .mcap files or folders of them, to annotate"),
@@ -85,15 +85,19 @@ class BagAnnotator(Node):
 
 
 def main(args: list[str] | None = None) -> None:
+    """Exit 0 when every bag was annotated, 1 when some failed, 2 when the node could not run at all
+    (a bad parameter, a model or preset that does not load): then with one line on stderr."""
     configure_dds()
     rclpy.init(args=args)
-    node = BagAnnotator()
+    node = None
     try:
+        node = BagAnnotator()
         code = node.run()
-    except ArmError as exc:
-        node.get_logger().error(str(exc))
+    except (ArmError, OSError, ValueError, ParameterException) as exc:
+        print(f"bag_annotator: {' '.join(str(exc).split())}", file=sys.stderr)
         code = 2
-    node.destroy_node()
+    if node is not None:
+        node.destroy_node()
     rclpy.shutdown()
     sys.exit(code)
 

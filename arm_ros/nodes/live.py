@@ -11,9 +11,12 @@ discovery.
   played again), or forward by more than the threshold beyond the wall time that passed.
 - `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
 - `choose_transport`: TOPIC (raw Image) if it is published, else TOPIC/compressed.
+- `trim_heap`: hands the heap's free pages back to the OS after each tick.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -187,3 +190,27 @@ def image_topics(graph: Iterable[tuple[str, Iterable[str]]], count_publishers: C
     names = {IMAGE: "Image", COMPRESSED_IMAGE: "CompressedImage"}
     return [f"{topic} [{names[t]}]" for topic, types in sorted(graph) for t in types
             if t in names and count_publishers(topic)]
+
+
+def _malloc_trim() -> Callable[[int], int] | None:
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to trim
+        return None
+
+
+_TRIM = _malloc_trim()
+
+
+def trim_heap() -> None:
+    """Return free heap pages to the OS (glibc's malloc_trim, ~0.1 ms).
+
+    Every second the intake takes in about 90 MB of camera frames, each a ~1 MB block that glibc
+    serves from its heap once its dynamic mmap threshold has risen past a frame's size. Freed blocks
+    between live ones cannot shrink the heap, so the node's RSS creeps up in steps over hours (5 % in
+    30 minutes, measured) though nothing leaks. Trimming after each tick keeps RSS at what is in use.
+    A fixed `MALLOC_MMAP_THRESHOLD_` does the same but maps and faults in every frame afresh, which
+    cost ~20 ms of p50 latency when measured."""
+    if _TRIM is not None:
+        _TRIM(0)
+

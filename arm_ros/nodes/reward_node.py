@@ -53,6 +53,7 @@ from arm_ros.nodes.live import (
     TickStats,
     choose_transport,
     image_topics,
+    trim_heap,
 )
 from arm_ros.nodes.params import Param, declare, help_text
 from arm_ros.nodes.spin import spin_node
@@ -301,6 +302,7 @@ class LiveReward:
             self.skip(tick)
         self.stats.finished(time.monotonic() - started, self.sampling.period_ns / NS)
         self.publish_diagnostics(t_ns)
+        trim_heap()  # after publishing: off the latency path
 
     def skip(self, tick: Tick) -> None:
         self.stats.invalid += 1

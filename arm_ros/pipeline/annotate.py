@@ -21,7 +21,7 @@ import json
 import logging
 import shutil
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +31,21 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import write_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import RunningProgress, anchor_tick, final_state_success, reconstruct_predictions
+from arm_ros.core.progress import (
+    RunningProgress,
+    anchor_tick,
+    final_state_success,
+    reconstruct_predictions,
+)
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io import BagWriter
-from arm_ros.io.discover import bag_fingerprint, bag_name, find_bags
+from arm_ros.io.discover import bag_name, find_bags
 from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
 from arm_ros.io.typestore import ARM_REWARD, header, stamp, typestore
-from arm_ros.pipeline.cache import EpisodeSteps, read_encoded
+from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, steps_key
 from arm_ros.pipeline.engine import Engine, window_starts
 from arm_ros.pipeline.weights import FrameSource, write_frame_outputs
 
@@ -158,11 +163,19 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
     return out
 
 
-def _part_key(bag: Path, engine: Engine, opts: AnnotateOptions, sampling: Sampling, start: float = 0.0) -> str:
-    # model_id covers weights, config and CLIP's weights; encoder_id the precision and the encoder it ran
-    blob = json.dumps([*bag_fingerprint(bag),
-                       engine.model_id, engine.encoder_id, opts.mode, opts.progress_mode, opts.completion_threshold, opts.fragment,
-                       asdict(sampling), start], sort_keys=True)
+# bumped whenever the same bag, model and options would annotate differently (the resume key below)
+PART_VERSION = 2
+
+
+def _part_key(bag: Path, engine: Engine, preset: Preset, opts: AnnotateOptions, sampling: Sampling,
+              start: float = 0.0) -> str:
+    """The key of a finished bag's part file: an earlier run's part is reused only if everything that
+    decides its annotation is the same. The steps key covers the bag's files, the preset, the image
+    size, the sampling and the reader's version; model_id the weights, config and CLIP's weights;
+    encoder_id the precision and the encoder it ran."""
+    blob = json.dumps([steps_key(bag, preset, tuple(engine.cfg.image_size), sampling), PART_VERSION,
+                       engine.model_id, engine.encoder_id, opts.mode, opts.progress_mode, opts.completion_threshold,
+                       opts.fragment, start], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -208,14 +221,14 @@ def annotate_jobs(jobs: Sequence[BagJob], engine: Engine, preset: Preset, opts: 
                                          steps.newest_ns, steps.frame_ns, steps.warnings, opts.completion_threshold)
 
 
-def _resume(bags: list[Path], names: list[str], parts: Path, engine: Engine, opts: AnnotateOptions,
-            sampling: Sampling) -> tuple[dict[str, EpisodeAnnotation], list[BagJob]]:
+def _resume(bags: list[Path], names: list[str], parts: Path, engine: Engine, preset: Preset,
+            opts: AnnotateOptions, sampling: Sampling) -> tuple[dict[str, EpisodeAnnotation], list[BagJob]]:
     """The bags finished by an earlier run (their part file exists) and the jobs still to do."""
     done: dict[str, EpisodeAnnotation] = {}
     todo = []
     for bag, name in zip(bags, names):
         start = _fragment_start(bag) if opts.fragment else 0.0
-        part = parts / f"{name}.{_part_key(bag, engine, opts, sampling, start)}.npz"
+        part = parts / f"{name}.{_part_key(bag, engine, preset, opts, sampling, start)}.npz"
         if part.is_file():
             done[name] = EpisodeAnnotation.load(part)
         else:
@@ -253,7 +266,7 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     if len(set(names)) != len(names):
         raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
     failures: dict[str, str] = {}
-    done, todo = _resume(bags, names, parts, engine, opts, sampling)
+    done, todo = _resume(bags, names, parts, engine, preset, opts, sampling)
     bar = tqdm(total=len(bags), initial=len(done), desc="annotating", unit="bag")
     samples = 0
     for job, result in _logging_above(bar, runner(todo, engine, preset, opts, sampling, cache_dir)):

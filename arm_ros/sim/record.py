@@ -3,7 +3,10 @@
 Each episode is a rosbag2 directory with real Trossen ALOHA topic names (`trossen_aloha` preset):
 three cameras (raw rgb8 Image or JPEG CompressedImage at `camera_hz`) and the two follower arms'
 JointState at 50 Hz; beside it `<episode>.truth.json`, a labels file (`arm_ros.labels`) with the
-sim's dense progress added.
+sim's dense progress added, and with `policy_data` `<episode>.policy.npz`: per control step the
+observed joint state, grip-site poses and cube pose, and the scripted command (grip-site targets and
+grippers) with the joint action it became, for training policies on the demos (the AW-BC
+experiment, `arm_ros.sim.policy`).
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wri
                "left_finger", "right_finger")
 START_NS = 1_700_000_000 * NS  # sim episodes are stamped from this instant
 EVAL_SEED_START = 1000  # seeds from here on are kept for external evaluation
+POLICY_FIELDS = ("qpos", "ee", "cube", "command", "action")  # the policy sidecar's per-step arrays
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,7 @@ class EpisodeSpec:
     image_format: str = "jpeg"  # "jpeg" (CompressedImage) or "raw" (rgb8 Image)
     jpeg_quality: int = 85
     rig: str = "default"  # camera placement, a key of arm_ros.sim.scene.RIGS
+    policy_data: bool = False  # also write <episode>.policy.npz (states, cube pose, actions per control step)
 
 
 def _make_env(rig: str = "default"):
@@ -139,6 +144,32 @@ def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float) -
     }
 
 
+def pose_vector(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """A grip-site pose as 9 numbers: position and the rotation matrix's first two columns (continuous,
+    unlike Euler angles or a quaternion's sign, so a network can regress it)."""
+    return np.concatenate([pos, rot[:, 0], rot[:, 1]])
+
+
+def command_vector(commands: dict) -> np.ndarray:
+    """Both arms' commands (grip-site target, gripper) as 20 numbers: per arm pose_vector and gripper."""
+    return np.concatenate([np.r_[pose_vector(pos, rot.as_matrix()), g]
+                           for pos, rot, g in (commands[0], commands[1])])
+
+
+def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str, list],
+                       progress: np.ndarray) -> None:
+    """`<episode>.policy.npz`, one row per control step (the joint stream's stamps, START_NS + step * dt):
+    `qpos` (14, gym-aloha's observation), `ee` (18, both grip sites' pose_vector), `cube` (7, position
+    + wxyz quaternion: privileged state), `command` (20, command_vector) and `action` (14, the joint
+    action the IK made of it; the last step, which sends none, repeats the one before), `progress`
+    (the sim's dense ground truth), with the episode's `variant` and `seed`."""
+    arrays = {k: np.array(v + (v[-1:] if k in ("command", "action") else []), np.float32) for k, v in rows.items()}
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, t_s=np.arange(len(rows["qpos"])) * dt, progress=progress,
+                                variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
+
+
 def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
     from gym_aloha.tasks.sim import BOX_POSE
@@ -162,6 +193,7 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     n_steps = int(round(max(t.end_t for t in timelines.values()) / dt))
     next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
     flags, cube, grip = [], [], []
+    rows: dict[str, list] = {k: [] for k in POLICY_FIELDS}  # the policy sidecar: what was seen, what was done
     with BagWriter(out_dir / spec.name, "mcap") as writer:
         for step in range(n_steps + 1):
             t_ns = START_NS + round(step * dt * NS)
@@ -171,15 +203,24 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
             # ground truth and the robot's own streams, at the instant before this control step
             flags.append(contact_flags(physics))
             cube.append(state["cube"])
-            grip.append(ik.site_pose(qpos, 1)[0])
+            ee = [ik.site_pose(qpos, arm) for arm in (0, 1)]
+            grip.append(ee[1][0])
+            for key, v in (("qpos", env.task.get_qpos(physics)), ("cube", box.copy()),
+                           ("ee", np.concatenate([pose_vector(*e) for e in ee]))):
+                rows[key].append(v)
             _write_joints(writer, preset, env, qpos, t_ns)
             if step * dt >= next_frame_s - 1e-9:
                 next_frame_s += 1 / spec.camera_hz
                 _write_frames(writer, preset, physics, spec, t_ns)
             if step == n_steps:
                 break
-            env.step(_action(timelines, commands, ik, qpos, state, step * dt))
-    summary = _summary(spec, dense_progress(np.array(flags), np.array(cube), np.array(grip)), n_steps, dt)
+            rows["action"].append(_action(timelines, commands, ik, qpos, state, step * dt))
+            rows["command"].append(command_vector(commands))
+            env.step(rows["action"][-1])
+    progress = dense_progress(np.array(flags), np.array(cube), np.array(grip))
+    summary = _summary(spec, progress, n_steps, dt)
+    if spec.policy_data:
+        _write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, dt, rows, progress)
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary

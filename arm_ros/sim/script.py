@@ -5,7 +5,8 @@ real demonstrations contain.
 - drop: the right gripper opens while carrying; the cube falls and nobody picks it up (fails).
 - regrasp: as drop, then the right arm picks the cube up again and the handover succeeds.
 - stall: the operator hesitates for a few seconds holding the cube, then finishes (succeeds).
-- miss: the right gripper closes beside the cube, lifts nothing and hovers (fails).
+- miss: the right gripper closes beside the cube (never touching it), lifts nothing and hovers
+  (fails).
 
 Each segment moves an arm from where it is to a target evaluated when the segment starts (so a
 regrasp goes to where the cube actually fell), with smooth-step timing; `slowdown` stretches every
@@ -26,6 +27,7 @@ OPEN, CLOSED = 1.0, 0.0  # gym-aloha's normalised gripper command
 # leaving its -x half free for the left gripper's horizontal grasp at the handover.
 RIGHT_GRASP = (0.012, 0.0, 0.006)
 LEFT_GRASP = (-0.016, 0.0, -0.006)
+MISS_OFFSET = (0.075, 0.095)  # the miss variant's grip site, metres from the cube's centre along x
 
 
 @dataclass
@@ -112,7 +114,10 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
     ]
     right: list[Segment] = []
     if variant == "miss":
-        off = rng.uniform(0.045, 0.07) * rng.choice([-1, 1])
+        # Beside the cube along x (the fingers close along y): the grip site 7.5-9.5 cm from the
+        # cube's centre, 5.5-7.5 cm from its face. Offsets of 4.5-6.5 cm sometimes caught the cube by
+        # its edge and carried it (held-out seeds 804, 809 and 819 of the README's cold-start check).
+        off = rng.uniform(MISS_OFFSET[0], MISS_OFFSET[1]) * rng.choice([-1, 1])
         side = rng.uniform(-0.02, 0.02)
         missed = [Segment(1.5 * k, _cube((off, side, 0.10), "pick_aligned", OPEN)),
                   Segment(1.0 * k, _cube((off, side, 0.0), "pick_aligned", OPEN)),

@@ -13,4 +13,3 @@ state:
 leader:
   - /leader_left/joint_states
   - /leader_right/joint_states
-transport: raw      # per camera raw|compressed for the live node (arm sim record writes compressed)
