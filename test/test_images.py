@@ -57,3 +57,32 @@ def test_corrupt_jpeg_is_reported():
     msg.data = np.frombuffer(b"not a jpeg", np.uint8)
     with pytest.raises(ImageError, match="does not decode"):
         decode_image(msg)
+
+
+@pytest.mark.parametrize("source, size, factor", [((640, 480), (96, 72), 4), ((640, 480), (224, 224), 2),
+                                                   ((224, 224), (224, 224), 1), ((640, 480), (640, 480), 1)])
+def test_jpeg_decodes_at_the_largest_scale_that_keeps_the_model_size(source, size, factor):
+    """A JPEG for a smaller model decodes at 1/2, 1/4 or 1/8 (never below the model's size) and
+    comes out as the full decode + resize would, within JPEG's own error."""
+    import cv2
+
+    from arm_ros.io.images import _REDUCED, _reduced_flag, jpeg_size
+
+    rgb = synthetic_frame(2, *source)
+    msg = compressed_msg(0, rgb, "jpeg")
+    assert jpeg_size(np.frombuffer(msg.data, np.uint8)) == source
+    assert _reduced_flag(source, size) == _REDUCED.get(factor, cv2.IMREAD_COLOR)
+    full = cv2.resize(cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1], size,
+                      interpolation=cv2.INTER_AREA)
+    out = decode_image(msg, size)
+    assert out.shape == (size[1], size[0], 3)
+    assert np.abs(out.astype(int) - full).mean() <= 3
+
+
+def test_png_and_odd_jpeg_headers_decode_in_full():
+    from arm_ros.io.images import jpeg_size
+
+    png = compressed_msg(0, synthetic_frame(1, 64, 48), "png")
+    assert jpeg_size(np.frombuffer(png.data, np.uint8)) is None
+    assert decode_image(png, (16, 12)).shape == (12, 16, 3)
+    assert jpeg_size(np.frombuffer(b"\xff\xd8\x00garbage", np.uint8)) is None

@@ -52,8 +52,9 @@ def _cache_key(bag: Path, preset: Preset, params: dict) -> str:
 
 def steps_key(bag: str | Path, preset: Preset, image_size: tuple[int, int], sampling: Sampling) -> str:
     """The cache key of a bag's steps (EpisodeSteps.key), known before anything is decoded."""
-    # v: the reader's version; bumped when it reads the same files differently (v3: split recordings as one)
-    params = {"image_size": list(image_size), **asdict(sampling), "v": 3}
+    # v: the reader's version; bumped when it reads the same files differently (v3: split recordings as
+    # one; v4: JPEGs decoded at a reduced DCT scale)
+    params = {"image_size": list(image_size), **asdict(sampling), "v": 4}
     return _cache_key(Path(bag), preset, params)
 
 
