@@ -1,6 +1,7 @@
 """Live node benchmark: reward_node fed by three 30 Hz 640x480 cameras and 50 Hz joints from another
 process; per-tick latency (newest input stamp -> ArmReward received), missed ticks, the node's own
-account of falling behind (/diagnostics: ticks passed over, overruns) and its RSS.
+account of falling behind (/diagnostics: ticks passed over, overruns), how many ticks used the frames
+it encoded early (`early`, the `early_encode` parameter) and its RSS.
 
 Targets on the 2-core machine: cnn p99 <= 150 ms and no missed tick, also with `--hog` (another
 process keeping one core busy, as camera drivers and a recorder do on a robot PC); RSS <= 2 GB and,
@@ -124,6 +125,7 @@ def summary(encoder: str, listen: Listener, rss: list[tuple[float, float]], elap
             "rss": float(np.nanmax(mb)), "growth": 100 * (np.nanmedian(last) / np.nanmedian(first) - 1),
             "behind": listen.ticks.get("behind", "?"), "overruns": listen.ticks.get("overruns", "?"),
             "compute": 1e3 * float(listen.ticks.get("worst_compute_s", "nan")),
+            "early": listen.ticks.get("early_encoded", "?"),
             "trace": [float(np.nanmedian(mb[(t >= m * 60) & (t < m * 60 + 60)]))
                       for m in range(0, int(elapsed // 60), 5)],
             "seconds": elapsed}
@@ -150,11 +152,11 @@ def main() -> None:
           f"threads:={args.threads} ({'all cores but one' if args.threads == 0 else 'as given'}), "
           f"{'one core busy with a hog' if args.hog else 'no hog'}")
     print(f"{'encoder':8} {'seconds':>8} {'ticks':>6} {'missed':>7} {'behind':>7} {'overruns':>9} {'p50 ms':>7} "
-          f"{'p95 ms':>7} {'p99 ms':>7} {'max compute ms':>15} {'RSS MB':>7} {'RSS +%':>7}")
+          f"{'p95 ms':>7} {'p99 ms':>7} {'max compute ms':>15} {'RSS MB':>7} {'RSS +%':>7} {'early':>6}")
     for r in rows:
         print(f"{r['encoder']:8} {r['seconds']:8.0f} {r['ticks']:6d} {r['missed']:7d} {r['behind']:>7} "
               f"{r['overruns']:>9} {r['p50']:7.1f} {r['p95']:7.1f} {r['p99']:7.1f} {r['compute']:15.1f} "
-              f"{r['rss']:7.0f} {r['growth']:7.1f}")
+              f"{r['rss']:7.0f} {r['growth']:7.1f} {r['early']:>6}")
     for r in rows:
         if len(r["trace"]) > 1:  # a soak: RSS (median MB over a minute) every 5 minutes
             trace = ", ".join(f"{5 * k}: {mb:.0f}" for k, mb in enumerate(r["trace"]))

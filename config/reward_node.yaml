@@ -18,3 +18,4 @@ reward_node:
     compile: false            # torch.compile the encoder at start-up (faster ticks with clip + bf16)
     camera_queue_depth: 10    # subscription queue per camera topic (messages)
     state_queue_depth: 50     # subscription queue per joint-state topic (messages)
+    early_encode: true        # encode a tick's frames halfway through `latency`; reused when none arrives later

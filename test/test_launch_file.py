@@ -2,9 +2,9 @@
 
 launch_ros has no wheel, so `ros2 launch` cannot run here; what can go wrong in the file without it
 running is checked statically: the package and executable it names exist (setup.py's console
-scripts, installed under lib/arm_ros/ as test_colcon_install checks), every launch argument it
-passes is a parameter the node declares, and config/reward_node.yaml, which it loads, holds only
-declared parameters under the node's name. A renamed parameter then fails here instead of on a
+scripts, installed under lib/arm_ros/ as test_colcon_install checks) and every launch argument it
+passes is a parameter the node declares, with the node's default (config/reward_node.yaml, which
+it loads, is checked in test_reward_node). A renamed parameter then fails here instead of on a
 robot, where the node would refuse the launch's value at start-up.
 """
 from __future__ import annotations
@@ -12,8 +12,6 @@ from __future__ import annotations
 import ast
 import re
 from pathlib import Path
-
-import yaml
 
 from arm_ros.nodes.reward_node import PARAMS
 
@@ -54,11 +52,3 @@ def test_launch_arguments_are_declared_parameters():
         if name in defaults:
             assert str(defaults[name]).lower() == value.lower(), (name, value, defaults[name])
 
-
-def test_parameter_file_holds_declared_parameters_under_the_node_name():
-    data = yaml.safe_load((ROOT / "config" / "reward_node.yaml").read_text())
-    assert list(data) == ["reward_node"]
-    params = data["reward_node"]["ros__parameters"]
-    assert set(params) <= DECLARED, set(params) - DECLARED
-    defaults = {p.name: p.default for p in PARAMS}
-    assert {k: v for k, v in params.items() if k in defaults} == {k: defaults[k] for k in params if k in defaults}

@@ -118,6 +118,18 @@ def test_schedule_takes_the_latest_due_tick():
     assert s.due(200 * NS) is None and s.wait_ns(200 * NS, 10 * MS) == 10 * MS
 
 
+def test_schedule_offers_the_next_tick_early_halfway_through_the_allowance():
+    s = TickSchedule(period_ns=NS, latency_ns=50 * MS)
+    assert s.early(10 * NS) is None  # no anchor yet
+    s.start(10 * NS)
+    assert s.early(10 * NS + 24 * MS) is None and s.early(10 * NS + 25 * MS) == (0, 10 * NS)
+    assert s.wait_ns(10 * NS + 20 * MS, 10 * MS, early=True) == 5 * MS
+    assert s.wait_ns(10 * NS + 20 * MS, 100 * MS, early=False) == 30 * MS
+    assert s.early(10 * NS + 50 * MS) is None  # due now: no longer early
+    assert s.due(10 * NS + 50 * MS) == (0, 10 * NS, 0)
+    assert s.early(10 * NS + 60 * MS) is None and s.early(11 * NS + 30 * MS) == (1, 11 * NS)
+
+
 def test_clock_watch_sees_jumps_not_jitter():
     w = ClockWatch(threshold_ns=NS // 2)
     assert w.observe(0, 0) == 0  # sim time without /clock yet reads 0

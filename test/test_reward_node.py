@@ -53,21 +53,28 @@ def cpu_hog():
 
 
 def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
+    """Every tick equals the offline causal annotation, while frames encoded early (halfway through
+    the latency allowance) are used wherever they were still the tick's frames."""
     from arm_ros_msgs.msg import ArmReward
+    from diagnostic_msgs.msg import DiagnosticArray
 
     bag = BAGS / "episode_0901_drop"
     listener = rclpy_context.create_node("test_reward_listener")
     got: list[ArmReward] = []
+    ticks: list[dict[str, str]] = []
     listener.create_subscription(ArmReward, "/reward_node/reward", got.append, 100)
+    listener.create_subscription(DiagnosticArray, "/diagnostics", lambda d: ticks.extend(
+        {v.key: v.value for v in s.values} for s in d.status if s.name.endswith(": ticks")), 100)
     # a generous latency allowance: frames stamped at a tick must reach the node by then, even on a busy CI box
     node = start_node("use_sim_time:=true", "preset:=trossen_aloha", "latency:=0.25")
     try:
         assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
         play(bag)
-        spin_until(listener, lambda: len(got) >= 14, 10)
+        spin_until(listener, lambda: len(got) >= 14 and ticks and int(ticks[-1]["ticks"]) >= 14, 10)
     finally:
         log = stop(node)
         listener.destroy_node()
+    assert int(ticks[-1]["early_encoded"]) > 0, ticks[-1]
     engine = Engine(resolve_model(None))
     (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
                              AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",

@@ -6,7 +6,8 @@ discovery.
   streams' first messages anchor the schedule, as the offline reader's first tick does.
 - `TickSchedule`: tick k at anchor + k * period, due at + latency. A node that fell behind (a tick
   computed longer than the period, or the clock jumped forward) takes the latest due tick and
-  skips the older ones, so its output never lags further and further behind.
+  skips the older ones, so its output never lags further and further behind. Halfway through the
+  latency allowance the tick is `early`: its frames can be encoded before it is due.
 - `ClockWatch`: a step of the ROS clock back by more than a threshold (sim time restarting, a bag
   played again), or forward by more than the threshold beyond the wall time that passed.
 - `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
@@ -111,12 +112,22 @@ class TickSchedule:
         skipped, self.next_index = latest - self.next_index, latest + 1
         return latest, self.anchor_ns + latest * self.period_ns, skipped
 
-    def wait_ns(self, now_ns: int, most_ns: int) -> int:
-        """How long until the next tick is due, at most `most_ns` (which is also the answer before the
-        schedule starts): a worker that sleeps this long starts each tick on time, even at high rates."""
+    def early(self, now_ns: int) -> tuple[int, int] | None:
+        """(index, t_ns) of the next tick from halfway through its latency allowance until it is due:
+        by then its frames have mostly arrived, and they can be encoded while the allowance runs out."""
+        if self.anchor_ns is None:
+            return None
+        t_ns = self.anchor_ns + self.next_index * self.period_ns
+        return (self.next_index, t_ns) if t_ns + self.latency_ns // 2 <= now_ns < t_ns + self.latency_ns else None
+
+    def wait_ns(self, now_ns: int, most_ns: int, early: bool = False) -> int:
+        """How long until the next tick is due (with `early`, until `early()` gives it), at most `most_ns`
+        (which is also the answer before the schedule starts): a worker that sleeps this long starts
+        each tick on time, even at high rates."""
         if self.anchor_ns is None:
             return most_ns
-        return min(most_ns, max(0, self.anchor_ns + self.next_index * self.period_ns + self.latency_ns - now_ns))
+        at = self.anchor_ns + self.next_index * self.period_ns + (self.latency_ns // 2 if early else self.latency_ns)
+        return min(most_ns, max(0, at - now_ns))
 
 
 @dataclass
@@ -132,6 +143,7 @@ class TickStats:
     worst_latency_s: float = 0.0
     compute_s: float = 0.0  # evaluation time of the last tick
     worst_compute_s: float = 0.0
+    early_used: int = 0  # published ticks whose frames were encoded early (none arrived after)
 
     def finished(self, compute_s: float, period_s: float) -> None:
         self.ticks += 1
@@ -151,7 +163,7 @@ class TickStats:
         return [("ticks", str(self.ticks)), ("skipped", str(self.invalid)), ("behind", str(self.behind)),
                 ("overruns", str(self.overruns)), ("tick_latency_s", f"{self.latency_s:.3f}"),
                 ("worst_tick_latency_s", f"{self.worst_latency_s:.3f}"), ("compute_s", f"{self.compute_s:.3f}"),
-                ("worst_compute_s", f"{self.worst_compute_s:.3f}")]
+                ("worst_compute_s", f"{self.worst_compute_s:.3f}"), ("early_encoded", str(self.early_used))]
 
 
 class ClockWatch:

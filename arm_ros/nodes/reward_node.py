@@ -8,6 +8,8 @@ Intake and ticks are apart, so a busy CPU cannot make a frame that arrived in ti
   evaluated at t + latency) the shared TickSampler picks the causal step from the buffers, the
   Engine encodes it and the CausalSession reuses the window's past steps. A worker that falls
   behind takes the latest due tick and counts the skipped ones (/diagnostics), never a queue.
+  With `early_encode`, the frames are encoded halfway through the latency allowance already, and
+  that feature is used at t + latency if the tick's frames are still the same ones.
 
 Cameras: `transport` empty subscribes to TOPIC and TOPIC/compressed and keeps the one that is
 published (raw if both), logging the choice; until every stream has a message it logs every 5 s
@@ -84,6 +86,8 @@ PARAMS = [
     Param("compile", False, "torch.compile the encoder at start-up (faster ticks with clip + bf16)"),
     Param("camera_queue_depth", 10, "subscription queue per camera topic, in messages", 1, 10000),
     Param("state_queue_depth", 50, "subscription queue per joint-state topic, in messages", 1, 10000),
+    Param("early_encode", True, "encode a tick's frames halfway through the latency allowance and use them when "
+          "no later frame arrives before the tick is due (lower latency; the same output)"),
 ]
 
 
@@ -126,6 +130,7 @@ class LiveReward:
                                    source=node.get_name(), warn=lambda k, t: None)
         self.session = self.engine.session()
         self.progress = RunningProgress(cfg.ref_progress_steps, cfg.regress_fraction, hold=cfg.anchor_hold)
+        self.early: tuple[int, int, np.ndarray | None, np.ndarray | None] | None = None  # index, t, images, feature
         self.stats, self.problems = TickStats(), {}  # problems: stream -> problem logged once until it clears
         self.resets: queue.SimpleQueue[bool] = queue.SimpleQueue()  # for the worker: True = also the schedule
         self.pubs = {"reward": node.create_publisher(ArmReward, "~/reward", 10),
@@ -263,6 +268,7 @@ class LiveReward:
         while not self.resets.empty():
             if self.resets.get():
                 self.schedule.reset()
+                self.early = None  # its tick index may come again
             self.session.reset()
             self.progress.reset()
 
@@ -272,7 +278,7 @@ class LiveReward:
         while not self.stop.wait(wait_s):
             try:
                 self.step()
-                wait_s = self.schedule.wait_ns(self.clock_now(), round(CHECK_PERIOD_S * NS)) / NS
+                wait_s = self.schedule.wait_ns(self.clock_now(), round(CHECK_PERIOD_S * NS), self.early_pending()) / NS
             except Exception as exc:  # noqa: BLE001 - the worker must outlive one bad tick
                 self.log.error(f"tick failed: {type(exc).__name__}: {exc}", throttle_duration_sec=10.0)
                 wait_s = CHECK_PERIOD_S
@@ -288,6 +294,28 @@ class LiveReward:
         due = self.schedule.due(now)
         if due is not None:
             self.tick(*due)
+        elif self.p["early_encode"]:
+            self.encode_early(now)
+
+    def early_pending(self) -> bool:
+        """Whether the next tick's frames are still to be encoded early."""
+        return bool(self.p["early_encode"]) and (self.early is None or self.early[0] != self.schedule.next_index)
+
+    def encode_early(self, now: int) -> None:
+        """Encode the next tick's frames as they stand halfway through its latency allowance. At the
+        tick, `compute` uses this feature only if the tick's decoded frames are the very same, so the
+        output is what encoding at the tick gives; a frame that arrives later costs one more encode."""
+        early = self.schedule.early(now)
+        if early is None or not self.early_pending():
+            return
+        tick = self.sampler.build(*early, self.buffers.snapshot(), lambda key, rec: rec.msg)
+        images = self.images(tick) if tick.valid else None
+        self.early = (*early, images, None if images is None else self.engine.encode(images)[0])
+
+    @staticmethod
+    def images(tick: Tick) -> np.ndarray:
+        """The tick's frames as the encoder takes them: (1, cameras, H, W, 3)."""
+        return np.stack([tick.images[c] for c in CAMERAS])[None]
 
     def tick(self, index: int, t_ns: int, skipped: int) -> None:
         started = time.monotonic()
@@ -313,8 +341,13 @@ class LiveReward:
     def compute(self, tick: Tick) -> None:
         for key in list(self.problems):
             self.log.info(f"{self.topics.get(key, key)} is back ({self.problems.pop(key)} cleared)")
-        images = np.stack([tick.images[c] for c in CAMERAS])[None]
-        feature = self.engine.encode(images)[0]
+        images, early = self.images(tick), self.early
+        if early is not None and early[3] is not None and early[:2] == (tick.index, tick.t_ns) \
+                and np.array_equal(early[2], images):
+            feature = early[3]
+            self.stats.early_used += 1
+        else:
+            feature = self.engine.encode(images)[0]
         probs, completion = self.session.push(feature, tick.state, tick.newest_stamp_ns, tick.index)
         progress = self.progress.update(probs, completion)
         self.publish(tick.newest_stamp_ns, probs, completion, progress)
