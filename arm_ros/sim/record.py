@@ -164,10 +164,9 @@ def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str,
     action the IK made of it; the last step, which sends none, repeats the one before), `progress`
     (the sim's dense ground truth), with the episode's `variant` and `seed`."""
     arrays = {k: np.array(v + (v[-1:] if k in ("command", "action") else []), np.float32) for k, v in rows.items()}
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, t_s=np.arange(len(rows["qpos"])) * dt, progress=progress,
-                                variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, t_s=np.arange(len(rows["qpos"])) * dt, progress=progress,
+                            variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
 
 
 def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
