@@ -96,3 +96,23 @@ def test_human_labels_win_over_pseudo_labels_wherever_they_are(tmp_path):
     kept = choose_labels(bag, LabelOptions([pseudo.parent], pseudo_confidence=0.9))
     assert kept.labels[0] == U and kept.labels[1] == 1  # below the confidence threshold: unlabelled
     assert choose_labels(tmp_path / "bags" / "nothing", LabelOptions([pseudo.parent])) is None
+
+
+def test_regressive_pseudo_labels_can_pass_a_lower_bar(tmp_path):
+    """--pseudo-regress-confidence: a regression at probability 0.6 is kept, a progressive or stagnant
+    interval at 0.6 is not; without it every class meets --pseudo-confidence."""
+    bag = tmp_path / "bags" / "episode_0901_drop"
+    shutil.copytree(BAGS / "episode_0901_drop", bag)
+    truth = load_labels(labels_path(BAGS / "episode_0901_drop"))
+    n = len(truth.labels)
+    labels = [-1, 1, 0, -1] + [0] * (n - 4)
+    confidence = [0.6, 0.6, 0.6, 0.4] + [0.99] * (n - 4)
+    write_labels(tmp_path / "pseudo" / "episode_0901_drop.labels.json", truth.episode, truth.tick_ns, labels,
+                 False, "pseudo", confidence=confidence)
+    kept = choose_labels(bag, LabelOptions([tmp_path / "pseudo"], pseudo_confidence=0.9)).labels
+    assert kept[:4].tolist() == [U, U, U, U] and (kept[4:] == 0).all()
+    kept = choose_labels(bag, LabelOptions([tmp_path / "pseudo"], pseudo_confidence=0.9,
+                                           pseudo_regress_confidence=0.5)).labels
+    assert kept[:4].tolist() == [-1, U, U, U] and (kept[4:] == 0).all()
+    kept = choose_labels(bag, LabelOptions([tmp_path / "pseudo"])).labels  # no bar: what the file holds
+    assert kept[:4].tolist() == [-1, 1, 0, -1]

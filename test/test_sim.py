@@ -128,7 +128,7 @@ def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
     ik = ArmIK(physics.model.ptr)
     timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
                                      physics.data.qpos.copy())
-    n_steps = int(round(max(t.end_t for t in timelines.values()) / dt))
+    n_steps = round(max(t.end_t for t in timelines.values()) / dt)
     flags, cube, grip = [], [], []
     for step in range(n_steps + 1):
         qpos = physics.data.qpos.copy()
@@ -144,20 +144,24 @@ def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return dense_progress(flags, cube, np.array(grip)), flags, cube
 
 
-# The README's cold-start seeds whose earlier miss (grip site 4.5-7 cm from the cube) caught the cube
-# by its edge and carried it (804, 809, 819), and a few others; ARM_SIM_WIDE=1 runs every seed of
-# the cold-start check (700-739, 800-829) and more, each as a miss.
-MISS_SEEDS = [3, 729, 804, 809, 819]
+# Seeds whose earlier miss (grip site 4.5-7 cm from the cube) caught the cube by its edge and
+# carried it: 804, 809 and 819 of the README's cold-start check (slowdown 2.7-3.3), 9 and 519 of the
+# default-rig data (`arm sim record`'s default slowdown 1-2); and two others. ARM_SIM_WIDE=1 runs
+# every seed of the cold-start check (700-739, 800-829), 0-29 and 900-909 at its slowdowns, and the
+# default-rig data's seeds (0-99, 500-524) at 1-2, each as a miss.
+COLD, DEFAULT = (2.7, 3.3), (1.0, 2.0)
+MISS_CASES = [(3, COLD), (729, COLD), (804, COLD), (809, COLD), (819, COLD), (9, DEFAULT), (519, DEFAULT)]
 if os.environ.get("ARM_SIM_WIDE"):
-    MISS_SEEDS = [*range(700, 740), *range(800, 830), *range(0, 30), *range(900, 910)]
+    MISS_CASES = ([(s, COLD) for s in [*range(700, 740), *range(800, 830), *range(30), *range(900, 910)]]
+                  + [(s, DEFAULT) for s in [*range(100), *range(500, 525)]])
 
 
-@pytest.mark.parametrize("seed", MISS_SEEDS)
-def test_miss_never_touches_the_cube(seed):
-    """The miss variant closes beside the cube and never grasps, pushes or lifts it, at the
-    cold-start check's slowdowns (2.7-3.3): the right fingers never touch the cube, the cube stays
-    where it settled, and the dense progress stays in the reach stage (below 0.35, a touch)."""
-    spec = plan(1, seed, ["miss"], (2.7, 3.3), rig="default")[0]
+@pytest.mark.parametrize("seed, slowdown", MISS_CASES)
+def test_miss_never_touches_the_cube(seed, slowdown):
+    """The miss variant closes beside the cube and never grasps, pushes or lifts it: the right
+    fingers never touch the cube, the cube stays where it settled, and the dense progress stays in
+    the reach stage (below 0.35, a touch)."""
+    spec = plan(1, seed, ["miss"], slowdown, rig="default")[0]
     progress, flags, cube = simulate_truth(spec)
     settled = cube[50:]  # the cube is spawned 3 cm above the table and falls in the first steps
     assert not flags[:, 1].any(), "the right gripper touched the cube"

@@ -77,6 +77,7 @@ def test_pseudo_labels_from_annotate_train_and_count_less(bags, tmp_path, capsys
                                  labels=LabelOptions([ann / "labels"], pseudo_weight=0.25))
         assert [(e.labels.source, e.weight) for e in episodes] == [("pseudo", 0.25), ("human", 1.0), ("pseudo", 0.25)]
         assert main(["train", str(bags / "bags"), "--labels", str(ann / "labels"), "--out", str(tmp_path / "m"),
+                     "--pseudo-confidence", "0.9", "--pseudo-regress-confidence", "0.8",
                      "--cache", str(tmp_path / "cache"), *TINY]) == 0
         assert "labels: 1 human, 2 pseudo" in capsys.readouterr().err
     finally:

@@ -39,6 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--pseudo-confidence", type=float, default=0.0, metavar="P",
                     help="also drop pseudo-labels whose stored probability is below P (default: keep what "
                          "arm annotate --label-confidence kept)")
+    tr.add_argument("--pseudo-regress-confidence", type=float, default=None, metavar="P",
+                    help="keep regressive pseudo-labels from this probability on, a lower bar than "
+                         "--pseudo-confidence for the rare class (annotate with --label-confidence <= P; "
+                         "default: --pseudo-confidence)")
     tr.add_argument("--val", nargs="*", default=[], metavar="PATH", help="held-out bags for per-epoch metrics")
     tr.add_argument("--val-split", type=float, default=0.0, metavar="FRACTION",
                     help="hold out the last FRACTION of the training bags (by name) when --val is not given")
@@ -155,7 +159,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     preset, recipe = load_preset(args.preset), recipe_values(args)
     cfg, tc = model_config(args, preset, recipe), train_config(args, recipe)
     sampling = sampling_from(args, 1.0)
-    labels = LabelOptions(args.labels, args.pseudo_weight, args.pseudo_confidence)
+    labels = LabelOptions(args.labels, args.pseudo_weight, args.pseudo_confidence, args.pseudo_regress_confidence)
     train_eps = load_episodes(args.paths, preset, cfg.image_size, args.cache, sampling=sampling, labels=labels)
     val_eps = load_episodes(args.val, preset, cfg.image_size, args.cache, sampling=sampling,
                             labels=labels) if args.val else []

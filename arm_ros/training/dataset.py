@@ -4,7 +4,11 @@ A bag's labels come from the folders given with `--labels` (in order) or from be
 (`arm_ros.core.labels.candidate_paths`). Human (and sim) labels win over pseudo-labels for the same
 episode whatever their place; among labels of one kind the first place wins. Pseudo-labels train
 with the loss weight `pseudo_weight`, and those whose stored confidence is below
-`pseudo_confidence` count as unlabelled.
+`pseudo_confidence` count as unlabelled. `pseudo_regress_confidence` sets a lower bar for the
+regressive class: a model trained on a few episodes is rarely sure of a regression (the rare class),
+so one bar for all leaves every drop unlabelled, and the retrain sees no more regressions than the
+labelled episodes hold. The file must then carry those labels: `arm annotate --emit-labels
+--label-confidence` at or below the lower bar (the file stores each interval's probability).
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ class LabelOptions:
     dirs: Sequence[Path] = ()
     pseudo_weight: float = 0.5
     pseudo_confidence: float = 0.0
+    pseudo_regress_confidence: float | None = None  # the bar for regressive pseudo-labels; None: pseudo_confidence
 
 
 @dataclass
@@ -58,14 +63,17 @@ class Episode:
 
 def choose_labels(bag: Path, opts: LabelOptions) -> EpisodeLabels | None:
     """The labels a bag trains on: the first human/sim labels found, else the first pseudo-labels,
-    with pseudo-labels below the confidence threshold unlabelled."""
+    with pseudo-labels below their class's confidence threshold unlabelled."""
     found = [load_labels(p) for p in candidate_paths(bag, opts.dirs)]
     found.sort(key=lambda lab: lab.source == "pseudo")  # stable: keeps the place order within a kind
     if not found:
         return None
     labels = found[0]
-    if labels.source == "pseudo" and labels.confidence is not None and opts.pseudo_confidence > 0:
-        low = ~(np.nan_to_num(labels.confidence) >= opts.pseudo_confidence)
+    if labels.source == "pseudo" and labels.confidence is not None:
+        need = np.full(len(labels.labels), opts.pseudo_confidence, np.float64)
+        if opts.pseudo_regress_confidence is not None:
+            need[labels.labels == -1] = opts.pseudo_regress_confidence
+        low = ~(np.nan_to_num(labels.confidence) >= need)
         labels.labels[low] = EpisodeLabels.UNLABELLED
     return labels
 
