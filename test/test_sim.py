@@ -113,22 +113,12 @@ def test_moved_rig_moves_every_camera_and_nothing_else(tmp_path, trossen):
 def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One episode's physics without renders or a bag, as `record_episode` steps it: the dense
     progress, the contact flags (left, right, table) and the cube's position per control step."""
-    from gym_aloha.tasks.sim import BOX_POSE
-    from gym_aloha.utils import sample_box_pose
-
     from arm_ros.sim import script
-    from arm_ros.sim.ik import ArmIK
-    from arm_ros.sim.record import _action, _make_env, _timelines
+    from arm_ros.sim.record import _action, start_episode
     from arm_ros.sim.truth import contact_flags, dense_progress
 
-    env, dt = _make_env(spec.rig)
-    BOX_POSE[0] = sample_box_pose(spec.seed)
-    env.reset()
+    env, dt, ik, timelines, commands, n_steps = start_episode(spec)
     physics = env.physics
-    ik = ArmIK(physics.model.ptr)
-    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
-                                     physics.data.qpos.copy())
-    n_steps = round(max(t.end_t for t in timelines.values()) / dt)
     flags, cube, grip = [], [], []
     for step in range(n_steps + 1):
         qpos = physics.data.qpos.copy()

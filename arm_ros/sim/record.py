@@ -169,27 +169,35 @@ def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str,
                             variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
 
 
-def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
-    """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
+def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK objects
+    """The episode's env reset to its seed's cube pose, the IK, both arms' timelines with their starting
+    commands, and the number of control steps: (env, dt, ik, timelines, commands, n_steps)."""
     from gym_aloha.tasks.sim import BOX_POSE
     from gym_aloha.utils import sample_box_pose
+
+    from arm_ros.sim.ik import ArmIK
+
+    env, dt = _make_env(spec.rig)
+    BOX_POSE[0] = sample_box_pose(spec.seed)
+    env.reset()
+    ik = ArmIK(env.physics.model.ptr)
+    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
+                                     env.physics.data.qpos.copy())
+    return env, dt, ik, timelines, commands, int(round(max(t.end_t for t in timelines.values()) / dt))
+
+
+def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
+    """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
 
     from arm_ros.core.presets import load_preset
     from arm_ros.io.writer import BagWriter
     from arm_ros.sim import script
-    from arm_ros.sim.ik import ArmIK
     from arm_ros.sim.truth import contact_flags, dense_progress
 
     out_dir = Path(out_dir)
     preset = load_preset("trossen_aloha")
-    env, dt = _make_env(spec.rig)
-    BOX_POSE[0] = sample_box_pose(spec.seed)
-    env.reset()
+    env, dt, ik, timelines, commands, n_steps = start_episode(spec)
     physics = env.physics
-    ik = ArmIK(physics.model.ptr)
-    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
-                                     physics.data.qpos.copy())
-    n_steps = int(round(max(t.end_t for t in timelines.values()) / dt))
     next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
     flags, cube, grip = [], [], []
     rows: dict[str, list] = {k: [] for k in POLICY_FIELDS}  # the policy sidecar: what was seen, what was done
