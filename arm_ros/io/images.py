@@ -67,7 +67,7 @@ _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 
 def jpeg_size(buf: np.ndarray) -> tuple[int, int] | None:
     """(width, height) from a JPEG's start-of-frame header, without decoding; None if not a JPEG
     (a PNG) or the header is not where it should be (the full decoder then judges the data)."""
-    data = buf.tobytes()[:65536]
+    data = buf[:65536].tobytes()  # the header is near the start; a frame can be megabytes
     if data[:2] != b"\xff\xd8":
         return None
     i = 2
