@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -264,13 +263,11 @@ def figure(rows: dict[str, dict], path: Path, subtitle: str) -> None:
 
 
 def machine() -> str:
-    name = platform.processor() or platform.machine()
-    try:
-        name = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"CPU: {name}, {os.cpu_count()} cores visible, load average {os.getloadavg()[0]:.1f}"
+    from arm_ros.pipeline.backends import FLAGS, cpu_info
+
+    name, flags = cpu_info()
+    shown = " ".join(f for f in FLAGS if f in flags) or "none of " + ", ".join(FLAGS)
+    return f"CPU: {name}, {os.cpu_count()} cores visible, flags {shown}, load average {os.getloadavg()[0]:.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -169,18 +169,23 @@ def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str,
                             variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
 
 
-def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK objects
-    """The episode's env reset to its seed's cube pose, the IK, both arms' timelines with their starting
-    commands, and the number of control steps: (env, dt, ik, timelines, commands, n_steps)."""
+def reset_env(rig: str, seed: int):  # noqa: ANN201 - dm_control and IK objects
+    """gym-aloha's env on `rig`, reset to seed's cube pose, and the IK on its model: (env, dt, ik)."""
     from gym_aloha.tasks.sim import BOX_POSE
     from gym_aloha.utils import sample_box_pose
 
     from arm_ros.sim.ik import ArmIK
 
-    env, dt = _make_env(spec.rig)
-    BOX_POSE[0] = sample_box_pose(spec.seed)
+    env, dt = _make_env(rig)
+    BOX_POSE[0] = sample_box_pose(seed)
     env.reset()
-    ik = ArmIK(env.physics.model.ptr)
+    return env, dt, ArmIK(env.physics.model.ptr)
+
+
+def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK objects
+    """The episode's env reset to its seed's cube pose, the IK, both arms' timelines with their starting
+    commands, and the number of control steps: (env, dt, ik, timelines, commands, n_steps)."""
+    env, dt, ik = reset_env(spec.rig, spec.seed)
     timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
                                      env.physics.data.qpos.copy())
     return env, dt, ik, timelines, commands, int(round(max(t.end_t for t in timelines.values()) / dt))

@@ -101,19 +101,13 @@ def command_action(ik, qpos: np.ndarray, command: np.ndarray) -> np.ndarray:
 def rollout(policy, seed: int, max_s: float = 25.0, rig: str = "default", replan: int = 5,
             ensemble: bool = False) -> RolloutResult:
     """One closed-loop episode from evaluation seed `seed`'s cube pose, scored by the sim's truth."""
-    from gym_aloha.tasks.sim import BOX_POSE
-    from gym_aloha.utils import sample_box_pose
-
-    from arm_ros.sim.ik import ArmIK
     from arm_ros.sim.policy import observation
-    from arm_ros.sim.record import _make_env, pose_vector
+    from arm_ros.sim.record import pose_vector, reset_env
     from arm_ros.sim.truth import contact_flags, dense_progress
 
-    env, dt = _make_env(rig)
-    BOX_POSE[0] = sample_box_pose(seed)
-    env.reset()
+    env, dt, ik = reset_env(rig, seed)
     physics = env.physics
-    ik, act = ArmIK(physics.model.ptr), ChunkExecutor(policy, replan, ensemble)
+    act = ChunkExecutor(policy, replan, ensemble)
     flags, cube, grip, max_reward, done_run = [], [], [], 0, 0
     for step in range(round(max_s / dt) + 1):
         box = physics.named.data.qpos["red_box_joint"].copy()
