@@ -131,12 +131,14 @@ def make_engine(row: Row, device: str, bags: list[Path]) -> Engine:
 
 
 def time_encoder(engine: Engine, images: np.ndarray) -> float:
-    """Seconds for Engine.encode over `images`, in the chunks read_encoded hands it (batch size matters:
-    on a CPU, small batches keep the activations in cache)."""
+    """Seconds to encode `images` as read_encoded does, chunk by chunk into one Engine.encoding (batch
+    size matters: on a CPU, small batches keep the activations in cache), without the decoding."""
     chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
     t0 = time.perf_counter()
+    encoding = engine.encoding()
     for k in range(0, len(images), chunk):
-        engine.encode(images[k:k + chunk])
+        encoding.add(images[k:k + chunk])
+    encoding.features()
     return time.perf_counter() - t0
 
 

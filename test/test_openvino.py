@@ -6,6 +6,7 @@ Small random CLIPs (arm_ros.testing.clip_random) stand in for ViT-B/32: the code
 """
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 from pathlib import Path
@@ -193,6 +194,25 @@ def test_decode_thread_feeds_the_encoder_chunk_by_chunk(reference, trossen, tmp_
     assert np.array_equal(got.images, steps.images) and np.allclose(feats, reference.encode(steps.images), atol=1e-6)
     again, cached = read_encoded(BAG, trossen, reference, Sampling(), cache_dir=tmp_path)  # both caches hit
     assert np.array_equal(cached, feats) and np.array_equal(again.images, steps.images)
+
+
+def test_openvino_streams_queue_chunks_in_order(clip_ckpt, user, reference, trossen, tmp_path):
+    """Two single-threaded streams take the parts of uneven chunks as they come free: the features
+    still come back in the steps' order, the same as one call and as read_encoded's."""
+    engine = Engine(clip_ckpt, encoder_backend="openvino", precision="fp32", threads=2, calibration=lambda cfg: user)
+    assert engine.ov_encoder.tower.streams == 2 and engine.ov_encoder.tower.compiled.get_property("NUM_STREAMS") == 2
+    steps = read_steps(BAG, trossen, (32, 32))
+    encoding = engine.encoding()
+    bounds = [0, 1, 4, 5, 13, len(steps)]
+    for a, b in itertools.pairwise(bounds):
+        encoding.add(steps.images[a:b])
+    feats = encoding.features()
+    want = reference.encode(steps.images)
+    assert feats.shape == want.shape and cosines(feats, want).min() >= backends.GATE_MIN_COSINE
+    assert np.allclose(feats, engine.encode(steps.images), atol=1e-5)
+    _, streamed = read_encoded(BAG, trossen, engine, Sampling(), cache_dir=None)
+    assert np.allclose(streamed, feats, atol=1e-5)
+    assert engine.encoding().features().shape == (0, want.shape[1])
 
 
 def test_an_error_in_the_encoder_stops_the_decode_thread(trossen):

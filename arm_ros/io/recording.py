@@ -21,12 +21,12 @@ from pathlib import Path, PurePath
 
 import yaml
 from rosbags.rosbag2.metadata import parse_qos
-from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
 from arm_ros.core.errors import ArmError, BagError
 from arm_ros.core.time import NS, seconds
 from arm_ros.io.discover import METADATA, compressed_files, recording_files, reindex_hint
+from arm_ros.io.mcap_chunks import ChunkedMcapReader
 from arm_ros.io.salvage import Conn, SalvagedBag, salvage_file
 
 if sys.version_info >= (3, 14):
@@ -35,7 +35,7 @@ else:
     from backports import zstd
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # a zstd frame; CDR starts with 00 00 or 00 01, so this never clashes
-STORAGE_READERS = {".mcap": McapReader, ".db3": Sqlite3Reader}
+STORAGE_READERS = {".mcap": ChunkedMcapReader, ".db3": Sqlite3Reader}
 
 
 class BagDamage(BagError):
@@ -47,7 +47,7 @@ class Part:
     """One storage file of a recording: its reader and how its channels map onto the recording's."""
 
     path: Path
-    storage: McapReader | Sqlite3Reader | SalvagedBag
+    storage: ChunkedMcapReader | Sqlite3Reader | SalvagedBag
     conn_of: dict[int, Conn] = field(default_factory=dict)  # storage channel id -> recording connection
 
     @property
@@ -71,7 +71,7 @@ def one_line(exc: BaseException, path: Path) -> str:
     return text or type(exc).__name__
 
 
-def open_storage(path: Path) -> tuple[McapReader | Sqlite3Reader | SalvagedBag, str | None]:
+def open_storage(path: Path) -> tuple[ChunkedMcapReader | Sqlite3Reader | SalvagedBag, str | None]:
     """A storage file's reader, and a damage note when only its readable part could be salvaged."""
     if path.suffix not in STORAGE_READERS:
         raise BagError(f"{path}: not a .mcap or .db3 storage file")

@@ -198,7 +198,12 @@ def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
 class OpenVinoTower:
     """A compiled tower: uint8 frames (B, H, W, 3) -> float32 embeddings (B, dim).
 
-    Compiled blobs go to the cache's CACHE_DIR, so a second start loads them instead of compiling.
+    One single-threaded stream per thread, each given its share of a batch, rather than one stream
+    whose threads meet at every layer: when another thread takes a core for a while (the decode
+    thread feeding `arm annotate`, a camera driver beside the node), only the stream on that core
+    waits, where a multi-threaded stream's other threads would wait with it (measured: 113 vs 85
+    images/s beside a busy decode thread, the same 170 alone). Compiled blobs go to the cache's
+    CACHE_DIR, so a second start loads them instead of compiling.
     """
 
     def __init__(self, ir: Path, precision: str, blobs: Path, threads: int | None = None) -> None:
@@ -207,18 +212,56 @@ class OpenVinoTower:
         core = ov.Core()
         blobs.mkdir(parents=True, exist_ok=True)
         core.set_property({"CACHE_DIR": str(blobs)})
-        config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "LATENCY"}
-        if threads:
-            config["INFERENCE_NUM_THREADS"] = int(threads)
+        streams = int(threads or len(os.sched_getaffinity(0)))
+        config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "THROUGHPUT",
+                  "NUM_STREAMS": streams, "INFERENCE_NUM_THREADS": streams}
         try:
             self.compiled = core.compile_model(str(ir), "CPU", config)
         except RuntimeError as exc:
             raise ArmError(f"{ir}: OpenVINO cannot compile the cached tower ({str(exc).splitlines()[0]}); "
                            f"delete {ir.parent} to rebuild it") from None
-        self.request = self.compiled.create_infer_request()
+        self.streams = streams
+        self.queue = ov.AsyncInferQueue(self.compiled, streams)
+        self.queue.set_callback(TowerRun.done)
         self.precision = precision
         self.ir = ir
 
     def __call__(self, frames: np.ndarray) -> np.ndarray:
-        self.request.infer({0: np.ascontiguousarray(frames, dtype=np.uint8)})
-        return self.request.get_output_tensor(0).data.copy()
+        run = TowerRun(self)
+        run.add(frames)
+        return run.result()
+
+
+class TowerRun:
+    """Frames handed to a tower a batch at a time, embeddings gathered in order.
+
+    Each batch is cut into one part per stream and queued; whichever stream is free takes the next
+    part. So no stream waits for another between batches, and the caller goes on (decoding the
+    next batch) while they run.
+    """
+
+    def __init__(self, tower: OpenVinoTower) -> None:
+        self.tower = tower
+        self.parts = 0
+        self.out: dict[int, np.ndarray] = {}
+
+    def add(self, frames: np.ndarray) -> None:
+        """Queue uint8 frames (B, H, W, 3); returns once every part has a stream (each waits, if need be,
+        for a stream to finish an earlier part)."""
+        frames = np.ascontiguousarray(frames, dtype=np.uint8)
+        for part in np.array_split(frames, min(self.tower.streams, len(frames))) if len(frames) else ():
+            self.tower.queue.start_async({0: part}, (self, self.parts))
+            self.parts += 1
+
+    @staticmethod
+    def done(request: object, userdata: tuple[TowerRun, int]) -> None:
+        """The queue's callback (on OpenVINO's thread): keeps a part's embeddings."""
+        run, index = userdata
+        run.out[index] = request.get_output_tensor(0).data.copy()
+
+    def result(self) -> np.ndarray:
+        """The embeddings (B, dim) of every frame added, in order, once the tower's queue is empty."""
+        self.tower.queue.wait_all()
+        if not self.parts:
+            return np.zeros((0, self.tower.compiled.output(0).get_partial_shape()[1].get_length()), np.float32)
+        return np.concatenate([self.out.pop(i) for i in range(self.parts)])

@@ -105,13 +105,13 @@ def read_encoded(bag: str | Path, preset: Preset, engine: Engine, sampling: Samp
     size = tuple(engine.cfg.image_size)
     key = steps_key(bag, preset, size, sampling)
     cached = engine.cached_features(key, cache_dir)
-    parts: list[np.ndarray] = []
+    encoding = engine.encoding()
     chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
     steps = read_steps(bag, preset, size, sampling, cache_dir=cache_dir, chunk=chunk,
-                       on_chunk=None if cached is not None else lambda images: parts.append(engine.encode(images)))
+                       on_chunk=None if cached is not None else encoding.add)
     if cached is not None:
         return steps, cached
-    feats = np.concatenate(parts) if parts else engine.encode(steps.images)
+    feats = encoding.features()
     engine.store_features(feats, key, cache_dir)
     return steps, feats
 

@@ -25,9 +25,41 @@ from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import ArmError
 from arm_ros.model.checkpoint import ARM_KIND, frozen_encoder_digest, load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
+from arm_ros.model.openvino import TowerRun
 from arm_ros.pipeline.backends import Calibration, OpenVinoEncoder, load_openvino, resolve_precision
 
 ENCODE_BATCH = 64
+
+
+class StepEncoding:
+    """Features of consecutive chunks of steps: `add` hands one over, `features` gathers them all in order.
+
+    Torch encodes a chunk as it is added. OpenVINO's tower queues it on its streams and `add` returns,
+    so a caller that reads the next chunk meanwhile (pipeline.cache.read_encoded) overlaps the two,
+    and the streams never wait for each other between chunks.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.run = TowerRun(engine.ov_encoder.tower) if engine.ov_encoder else None
+        self.parts: list[np.ndarray] = []
+        self.steps = 0
+
+    def add(self, images: np.ndarray) -> None:
+        for k in range(0, len(images), ENCODE_BATCH):
+            chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
+            if self.run:
+                self.run.add(chunk.reshape(-1, *chunk.shape[2:]))
+            else:
+                self.parts.append(self.engine._encode_torch(chunk))
+        self.steps += len(images)
+
+    def features(self) -> np.ndarray:
+        """float32 (steps, feature_dim), once every chunk is encoded."""
+        if self.run and self.steps:
+            return self.run.result().reshape(self.steps, -1)
+        return np.concatenate(self.parts) if self.parts else np.zeros((0, self.engine.model.encoder.feature_dim),
+                                                                      np.float32)
 
 
 class Engine:
@@ -129,11 +161,13 @@ class Engine:
     def encode(self, images: np.ndarray) -> np.ndarray:
         """uint8 (N, cameras, H, W, 3) at cfg.image_size -> float32 (N, feature_dim); all cameras of a
         chunk of steps go through the encoder as one batch."""
-        out = []
-        for k in range(0, len(images), ENCODE_BATCH):
-            chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
-            out.append(self.ov_encoder.encode(chunk) if self.ov_encoder else self._encode_torch(chunk))
-        return np.concatenate(out) if out else np.zeros((0, self.model.encoder.feature_dim), np.float32)
+        encoding = self.encoding()
+        encoding.add(images)
+        return encoding.features()
+
+    def encoding(self) -> StepEncoding:
+        """An encoding of steps handed over chunk by chunk (see StepEncoding)."""
+        return StepEncoding(self)
 
     @torch.no_grad()
     def _encode_torch(self, chunk: np.ndarray) -> np.ndarray:
