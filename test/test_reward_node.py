@@ -246,7 +246,9 @@ def test_camera_that_stops_for_3_s_skips_ticks_then_starts_a_new_window(robot):
     after = [r for r, s in zip(rewards, stamps, strict=True) if s >= back]
     assert len(before) >= 4 and len(after) >= 3, (len(before), len(after), log)
     assert max(len(r.window_stamps) for r in before) == 5
-    assert [len(r.window_stamps) for r in after[:3]] == [1, 2, 3], "the first tick after the gap starts a window"
+    assert [len(r.window_stamps) for r in after[:3]] == [1, 2, 3], (  # the first tick after the gap starts a window
+        [(round((s - back) / NS, 3), len(r.window_stamps)) for r, s in zip(rewards, stamps, strict=True) if s >= back],
+        log)
     topic = "/cam_high/camera/color/image_rect_raw"
     assert log.count(f"{topic} stale") == 1 and log.count("skipping ticks until it recovers") == 1, log
     assert log.count(f"{topic} is back") == 1, log
