@@ -200,7 +200,7 @@ def test_openvino_streams_queue_chunks_in_order(clip_ckpt, user, reference, tros
     """Two single-threaded streams take the parts of uneven chunks as they come free: the features
     still come back in the steps' order, the same as one call and as read_encoded's."""
     engine = Engine(clip_ckpt, encoder_backend="openvino", precision="fp32", threads=2, calibration=lambda cfg: user)
-    assert engine.ov_encoder.tower.streams == 2 and engine.ov_encoder.tower.compiled.get_property("NUM_STREAMS") == 2
+    assert engine.ov_encoder.tower.streams == 2 and engine.ov_encoder.tower.requests == 2
     steps = read_steps(BAG, trossen, (32, 32))
     encoding = engine.encoding()
     bounds = [0, 1, 4, 5, 13, len(steps)]

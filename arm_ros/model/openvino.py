@@ -198,12 +198,13 @@ def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
 class OpenVinoTower:
     """A compiled tower: uint8 frames (B, H, W, 3) -> float32 embeddings (B, dim).
 
-    One single-threaded stream per thread, each given its share of a batch, rather than one stream
-    whose threads meet at every layer: when another thread takes a core for a while (the decode
-    thread feeding `arm annotate`, a camera driver beside the node), only the stream on that core
-    waits, where a multi-threaded stream's other threads would wait with it (measured: 113 vs 85
-    images/s beside a busy decode thread, the same 170 alone). Compiled blobs go to the cache's
-    CACHE_DIR, so a second start loads them instead of compiling.
+    OpenVINO's throughput streams (on a few cores, one single-threaded stream per thread), each
+    given its share of a batch, rather than one stream whose threads meet at every layer: when
+    another thread takes a core for a while (the decode thread feeding `arm annotate`, a camera
+    driver beside the node), only the stream on that core waits, where a multi-threaded stream's
+    other threads would wait with it (measured on 2 cores: 113 vs 85 images/s beside a busy decode
+    thread, the same 170 alone). Compiled blobs go to the cache's CACHE_DIR, so a second start
+    loads them instead of compiling.
     """
 
     def __init__(self, ir: Path, precision: str, blobs: Path, threads: int | None = None) -> None:
@@ -212,16 +213,16 @@ class OpenVinoTower:
         core = ov.Core()
         blobs.mkdir(parents=True, exist_ok=True)
         core.set_property({"CACHE_DIR": str(blobs)})
-        streams = int(threads or len(os.sched_getaffinity(0)))
         config = {"INFERENCE_PRECISION_HINT": HINTS[precision], "PERFORMANCE_HINT": "THROUGHPUT",
-                  "NUM_STREAMS": streams, "INFERENCE_NUM_THREADS": streams}
+                  "INFERENCE_NUM_THREADS": int(threads or len(os.sched_getaffinity(0)))}
         try:
             self.compiled = core.compile_model(str(ir), "CPU", config)
         except RuntimeError as exc:
             raise ArmError(f"{ir}: OpenVINO cannot compile the cached tower ({str(exc).splitlines()[0]}); "
                            f"delete {ir.parent} to rebuild it") from None
-        self.streams = streams
-        self.queue = ov.AsyncInferQueue(self.compiled, streams)
+        self.streams = int(self.compiled.get_property("NUM_STREAMS"))
+        self.requests = int(self.compiled.get_property("OPTIMAL_NUMBER_OF_INFER_REQUESTS"))  # one per stream
+        self.queue = ov.AsyncInferQueue(self.compiled, self.requests)
         self.queue.set_callback(TowerRun.done)
         self.precision = precision
         self.ir = ir
@@ -235,9 +236,9 @@ class OpenVinoTower:
 class TowerRun:
     """Frames handed to a tower a batch at a time, embeddings gathered in order.
 
-    Each batch is cut into one part per stream and queued; whichever stream is free takes the next
-    part. So no stream waits for another between batches, and the caller goes on (decoding the
-    next batch) while they run.
+    Each batch is cut into one part per infer request (OpenVINO's optimal number: one per stream)
+    and queued; whichever stream is free takes the next part. So no stream waits for another
+    between batches, and the caller goes on (decoding the next batch) while they run.
     """
 
     def __init__(self, tower: OpenVinoTower) -> None:
@@ -249,7 +250,7 @@ class TowerRun:
         """Queue uint8 frames (B, H, W, 3); returns once every part has a stream (each waits, if need be,
         for a stream to finish an earlier part)."""
         frames = np.ascontiguousarray(frames, dtype=np.uint8)
-        for part in np.array_split(frames, min(self.tower.streams, len(frames))) if len(frames) else ():
+        for part in np.array_split(frames, min(self.tower.requests, len(frames))) if len(frames) else ():
             self.tower.queue.start_async({0: part}, (self, self.parts))
             self.parts += 1
 
