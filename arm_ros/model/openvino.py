@@ -196,7 +196,7 @@ def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
 
 
 class OpenVinoTower:
-    """A compiled tower: uint8 frames (B, H, W, 3) -> float32 embeddings (B, dim).
+    """A compiled tower: uint8 frames (B, H, W, 3) -> float32 embeddings (B, dim), run through TowerRun.
 
     OpenVINO's throughput streams (on a few cores, one single-threaded stream per thread), each
     given its share of a batch, rather than one stream whose threads meet at every layer: when
@@ -227,29 +227,27 @@ class OpenVinoTower:
         self.precision = precision
         self.ir = ir
 
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        run = TowerRun(self)
-        run.add(frames)
-        return run.result()
 
 
 class TowerRun:
-    """Frames handed to a tower a batch at a time, embeddings gathered in order.
+    """Steps handed to a tower a chunk at a time, their embeddings gathered in order.
 
-    Each batch is cut into one part per infer request (OpenVINO's optimal number: one per stream)
-    and queued; whichever stream is free takes the next part. So no stream waits for another
-    between batches, and the caller goes on (decoding the next batch) while they run.
+    Each chunk's frames are cut into one part per infer request (OpenVINO's optimal number: one per
+    stream) and queued; whichever stream is free takes the next part. So no stream waits for another
+    between chunks, and the caller goes on (decoding the next chunk) while they run.
     """
 
     def __init__(self, tower: OpenVinoTower) -> None:
         self.tower = tower
         self.parts = 0
+        self.steps = 0
         self.out: dict[int, np.ndarray] = {}
 
-    def add(self, frames: np.ndarray) -> None:
-        """Queue uint8 frames (B, H, W, 3); returns once every part has a stream (each waits, if need be,
-        for a stream to finish an earlier part)."""
-        frames = np.ascontiguousarray(frames, dtype=np.uint8)
+    def add(self, steps: np.ndarray) -> None:
+        """Queue uint8 steps (N, cameras, H, W, 3); returns once every part has a stream (each waits, if
+        need be, for a stream to finish an earlier part)."""
+        frames = np.ascontiguousarray(steps, dtype=np.uint8).reshape(-1, *steps.shape[2:])
+        self.steps += len(steps)
         for part in np.array_split(frames, min(self.tower.requests, len(frames))) if len(frames) else ():
             self.tower.queue.start_async({0: part}, (self, self.parts))
             self.parts += 1
@@ -261,8 +259,7 @@ class TowerRun:
         run.out[index] = request.get_output_tensor(0).data.copy()
 
     def result(self) -> np.ndarray:
-        """The embeddings (B, dim) of every frame added, in order, once the tower's queue is empty."""
+        """The features (N, cameras * dim) of every step added (at least one), in order, once the
+        tower's queue is empty."""
         self.tower.queue.wait_all()
-        if not self.parts:
-            return np.zeros((0, self.tower.compiled.output(0).get_partial_shape()[1].get_length()), np.float32)
-        return np.concatenate([self.out.pop(i) for i in range(self.parts)])
+        return np.concatenate([self.out.pop(i) for i in range(self.parts)]).reshape(self.steps, -1)

@@ -44,7 +44,7 @@ from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.model.config import ModelConfig
-from arm_ros.model.openvino import OpenVinoTower, TowerCache, calibrate_int8, ensure_fp32_ir, ov_version
+from arm_ros.model.openvino import OpenVinoTower, TowerCache, TowerRun, calibrate_int8, ensure_fp32_ir, ov_version
 
 if TYPE_CHECKING:
     from arm_ros.pipeline.engine import Engine
@@ -227,8 +227,9 @@ class OpenVinoEncoder:
         self.id = f"openvino-{self.precision}-{ov_version()}-{digest}"
 
     def encode(self, images: np.ndarray) -> np.ndarray:
-        n = len(images)
-        return self.tower(images.reshape(n * images.shape[1], *images.shape[2:])).reshape(n, -1)
+        run = TowerRun(self.tower)
+        run.add(images)
+        return run.result()
 
 
 def _clip_cache(engine: Engine, checkpoint: Path) -> TowerCache:

@@ -42,22 +42,20 @@ class StepEncoding:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self.run = TowerRun(engine.ov_encoder.tower) if engine.ov_encoder else None
-        self.parts: list[np.ndarray] = []
-        self.steps = 0
+        self.parts: list[np.ndarray] = []  # torch's features, chunk by chunk
 
     def add(self, images: np.ndarray) -> None:
         for k in range(0, len(images), ENCODE_BATCH):
             chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
             if self.run:
-                self.run.add(chunk.reshape(-1, *chunk.shape[2:]))
+                self.run.add(chunk)
             else:
                 self.parts.append(self.engine._encode_torch(chunk))
-        self.steps += len(images)
 
     def features(self) -> np.ndarray:
         """float32 (steps, feature_dim), once every chunk is encoded."""
-        if self.run and self.steps:
-            return self.run.result().reshape(self.steps, -1)
+        if self.run and self.run.steps:
+            return self.run.result()
         return np.concatenate(self.parts) if self.parts else np.zeros((0, self.engine.model.encoder.feature_dim),
                                                                       np.float32)
 
