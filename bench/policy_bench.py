@@ -20,9 +20,7 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -145,19 +143,12 @@ def train_one(out: str, name: str, seed: int, steps: int, horizon: int) -> tuple
     return str(path), time.perf_counter() - t0
 
 
-def pool(workers: int) -> ProcessPoolExecutor:
-    """Fresh interpreters (spawn): no torch or OpenMP state forked from this one."""
-    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
-
-
 def train_all(args: argparse.Namespace) -> dict[tuple[str, int], str]:
+    from arm_ros.sim.rollout import map_processes
+
     jobs = [(name, seed) for seed in range(args.train_seeds) for name in args.weightings]
     argv = [(str(args.out), n, s, args.steps, args.horizon) for n, s in jobs]
-    if args.workers <= 1:
-        done = [train_one(*a) for a in argv]
-    else:
-        with pool(args.workers) as ex:
-            done = list(ex.map(train_one, *zip(*argv)))
+    done = list(map_processes(train_one, *zip(*argv), workers=args.workers))
     for (n, s), (_, wall) in zip(jobs, done):
         print(f"  policy {n} seed {s}: {wall:.0f} s", flush=True)
     return {job: path for job, (path, _) in zip(jobs, done)}

@@ -135,3 +135,13 @@ def test_drop_counting_and_wilson_interval():
     lo, hi = policy_bench.wilson(50, 100)
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
     assert policy_bench.wilson(0, 2) == (0.0, pytest.approx(0.6576, abs=1e-3))
+
+
+def test_map_processes_gives_the_same_in_order_inline_and_in_processes():
+    import math
+
+    from arm_ros.sim.rollout import map_processes
+
+    expected = [float(i * i) for i in range(7)]
+    assert list(map_processes(math.pow, range(7), [2] * 7, workers=1)) == expected
+    assert list(map_processes(math.pow, range(7), [2] * 7, workers=2, chunksize=3)) == expected

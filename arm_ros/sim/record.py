@@ -193,7 +193,6 @@ def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK object
 
 def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
-
     from arm_ros.core.presets import load_preset
     from arm_ros.io.writer import BagWriter
     from arm_ros.sim import script

@@ -13,7 +13,7 @@ has been complete for `DONE_HOLD_S` or after `max_s`.
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import cache
@@ -39,12 +39,9 @@ class RolloutResult:
 
 def count_drops(flags: np.ndarray, cube_z: np.ndarray) -> int:
     """Times the cube went from held in the air (by either gripper) back to touching the table."""
-    from scipy.ndimage import median_filter
+    from arm_ros.sim.truth import smooth_contacts
 
-    from arm_ros.sim.truth import SMOOTH_STEPS
-
-    smooth = median_filter(flags.astype(np.uint8), size=(SMOOTH_STEPS, 1), mode="nearest").astype(bool)
-    left, right, table = smooth.T
+    left, right, table = smooth_contacts(flags).T
     airborne = (left | right) & ~table & (cube_z - cube_z[0] > LIFT_M)
     drops, lifted = 0, False
     for up, down in zip(airborne, table):
@@ -143,24 +140,25 @@ def _rollout_task(path: str, seed: int, kwargs: dict) -> tuple[str, RolloutResul
     return path, rollout(_cached_policy(path), seed, **kwargs)
 
 
+def map_processes(fn: Callable, *iterables: Iterable, workers: int, chunksize: int = 1) -> Iterator:
+    """fn over the iterables, in order: inline with `workers` <= 1, else in that many fresh interpreters
+    (spawn: no torch or OpenMP thread state forked from the caller's)."""
+    if workers <= 1:
+        yield from map(fn, *iterables)
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        yield from pool.map(fn, *iterables, chunksize=chunksize)
+
+
 def evaluate(policy_paths: Sequence[str | Path], seeds: Sequence[int], workers: int = 2,
              done: Callable[[int, int], None] | None = None, **kwargs) -> dict[str, list[RolloutResult]]:
     """Every policy on every seed, in `workers` processes; results per policy path, in seed order.
     `done(finished, total)` is called after each rollout (for a progress line)."""
     tasks = [(str(p), int(s)) for p in policy_paths for s in seeds]
     results: dict[str, list[RolloutResult]] = {str(p): [] for p in policy_paths}
-    if workers <= 1:
-        outcomes = (_rollout_task(p, s, kwargs) for p, s in tasks)
-        for i, (p, r) in enumerate(outcomes, 1):
-            results[p].append(r)
-            if done is not None:
-                done(i, len(tasks))
-        return results
-    # fresh interpreters (spawn): no torch or OpenMP thread state forked from the caller's
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        outcomes = pool.map(_rollout_task, *zip(*tasks), [kwargs] * len(tasks), chunksize=4)
-        for i, (p, r) in enumerate(outcomes, 1):
-            results[p].append(r)
-            if done is not None:
-                done(i, len(tasks))
+    outcomes = map_processes(_rollout_task, *zip(*tasks), [kwargs] * len(tasks), workers=workers, chunksize=4)
+    for i, (p, r) in enumerate(outcomes, 1):
+        results[p].append(r)
+        if done is not None:
+            done(i, len(tasks))
     return results

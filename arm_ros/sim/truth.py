@@ -33,10 +33,14 @@ def contact_flags(physics) -> tuple[bool, bool, bool]:
     return left, right, (CUBE_GEOM, "table") in pairs
 
 
+def smooth_contacts(flags: np.ndarray) -> np.ndarray:
+    """(N, 3) contact flags with the flicker of a grasp taken out: a centred median over 0.5 s."""
+    return median_filter(flags.astype(np.uint8), size=(SMOOTH_STEPS, 1), mode="nearest").astype(bool)
+
+
 def dense_progress(flags: np.ndarray, cube: np.ndarray, right_grip: np.ndarray) -> np.ndarray:
     """Progress per control step from (N, 3) contact flags, (N, 3) cube and right grip positions."""
-    smooth = median_filter(flags.astype(np.uint8), size=(SMOOTH_STEPS, 1), mode="nearest").astype(bool)
-    left, right, table = smooth.T
+    left, right, table = smooth_contacts(flags).T
     z_rest = cube[0, 2]
     d0 = max(np.linalg.norm(right_grip[0] - cube[0]), 1e-3)
     reach = 0.3 * (1 - np.clip(np.linalg.norm(right_grip - cube, axis=1) / d0, 0, 1))
