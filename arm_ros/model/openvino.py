@@ -11,7 +11,7 @@ INFERENCE_PRECISION_HINT); `int8` is the graph after NNCF post-training quantisa
 user's own frames (the operations NNCF leaves unquantised run in fp32).
 
 The cache lives beside the checkpoint, in `<checkpoint>/openvino/` (or, when the checkpoint's
-folder is read-only, `$XDG_CACHE_HOME/arm_ros/openvino/<checkpoint>-<path digest>/`), so
+folder is read-only, `<user cache dir>/openvino/<checkpoint>-<path digest>/`, core.resources), so
 retraining a checkpoint (which replaces its folder) drops it:
 
     <encoder>-fp32-<openvino version>/model.xml|bin   the exported tower (compiled as fp32 or bf16)
@@ -43,6 +43,7 @@ from torch import nn
 
 from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import ArmError
+from arm_ros.core.resources import user_cache_dir
 from arm_ros.model.encoders import ClipEncoder
 
 log = logging.getLogger("arm_ros.openvino")
@@ -82,9 +83,8 @@ def cache_root(checkpoint: str | Path) -> Path:
     checkpoint = Path(checkpoint).resolve()
     if os.access(checkpoint, os.W_OK):
         return checkpoint / "openvino"
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     digest = hashlib.sha256(str(checkpoint).encode()).hexdigest()[:8]
-    return base / "arm_ros" / "openvino" / f"{checkpoint.name}-{digest}"
+    return user_cache_dir() / "openvino" / f"{checkpoint.name}-{digest}"
 
 
 @dataclass(frozen=True)
