@@ -8,7 +8,7 @@ from pathlib import Path
 
 from arm_ros.core.presets import DEFAULT_PRESET, Preset, load_preset
 from arm_ros.core.resources import user_cache_dir
-from arm_ros.core.sampling import Sampling
+from arm_ros.core.sampling import STAMP_SOURCES, Sampling
 
 
 def naming(path: str | Path, error: object) -> str:
@@ -24,21 +24,26 @@ def command(sub: argparse._SubParsersAction, name: str, help: str, examples: str
 
 
 def add_sampling_args(p: argparse.ArgumentParser, rate_default: float | None = None) -> None:
+    """The causal rule's options; defaults and choices come from `Sampling`, the one place they are set."""
     p.add_argument("--preset", default=DEFAULT_PRESET,
                    help=f"topic preset name or YAML path (default: {DEFAULT_PRESET})")
     p.add_argument("--rate-hz", type=float, default=rate_default,
                    help="tick rate (default: " + (f"{rate_default:g}" if rate_default else "the checkpoint's") + ")")
-    p.add_argument("--max-age", type=float, default=0.5, metavar="S",
-                   help="a tick is skipped when a stream's latest message is older than this (default: 0.5 s)")
-    p.add_argument("--stamp-source", choices=("header", "receive"), default="header",
-                   help="judge message times by header stamp or receive (bag log) time (default: header)")
-    p.add_argument("--latency", type=float, default=0.05, metavar="S",
-                   help="a message counts at tick t if received by t + S, as for the live node (default: 0.05 s)")
+    p.add_argument("--max-age", type=float, default=Sampling.max_age_s, metavar="S",
+                   help="a tick is skipped when a stream's latest message is older than this "
+                        f"(default: {Sampling.max_age_s:g} s)")
+    p.add_argument("--stamp-source", choices=STAMP_SOURCES, default=Sampling.stamp_source,
+                   help="judge message times by header stamp or receive (bag log) time "
+                        f"(default: {Sampling.stamp_source})")
+    p.add_argument("--latency", type=float, default=Sampling.latency_s, metavar="S",
+                   help="a message counts at tick t if received by t + S, as for the live node "
+                        f"(default: {Sampling.latency_s:g} s)")
 
 
 def add_cache_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=user_cache_dir(),
-                   help="decoded-step and feature cache (default: $XDG_CACHE_HOME/arm_ros or ~/.cache/arm_ros)")
+                   help="decoded-step and feature cache (default: $XDG_CACHE_HOME/arm_ros if absolute, else "
+                        "~/.cache/arm_ros)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
 
 

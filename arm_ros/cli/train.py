@@ -14,7 +14,9 @@ from arm_ros.cli.common import (
     sampling_from,
     setup_inference,
 )
+from arm_ros.core import progress
 from arm_ros.core.errors import ArmError
+from arm_ros.model.config import ENCODERS, ModelConfig
 
 RECIPE_FLAGS = {"d_model": "--d-model", "n_layers": "--layers", "n_heads": "--heads", "epochs": "--epochs",
                 "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
@@ -52,16 +54,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="defaults for the flags below marked (recipe): cold-start (tens of episodes; d 128, "
                          "4 layers, 4 heads, 30 epochs, batch 32, lr 3e-4, 100 warm-up steps) or paper (d 512, "
                          "8 layers, 8 heads, 2 epochs, batch 64, lr 5e-5, 1000 warm-up) (default: cold-start)")
-    tr.add_argument("--encoder", choices=("cnn", "clip"), default="cnn")
+    tr.add_argument("--encoder", choices=ENCODERS, default=ModelConfig.encoder)
     tr.add_argument("--clip-path", default="", help="local CLIP ViT-B/32 (Hugging Face directory) for --encoder clip")
     tr.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                     help="encoder input size (default: 96 72 for cnn, 224 224 for clip)")
     tr.add_argument("--d-model", type=int, default=None, help="(recipe)")
     tr.add_argument("--layers", type=int, default=None, help="(recipe)")
     tr.add_argument("--heads", type=int, default=None, help="(recipe)")
-    tr.add_argument("--window", type=int, default=5, help="causal window in ticks (paper: 5)")
-    tr.add_argument("--anchor-hold", type=int, default=2, metavar="K",
-                    help="completion must hold K ticks to anchor progress at 1 (default: 2)")
+    tr.add_argument("--window", type=int, default=ModelConfig.window,
+                    help=f"causal window in ticks (paper and default: {ModelConfig.window})")
+    tr.add_argument("--anchor-hold", type=int, default=ModelConfig.anchor_hold, metavar="K",
+                    help=f"completion must hold K ticks to anchor progress at 1 (default: {ModelConfig.anchor_hold})")
     tr.add_argument("--regress-fraction", type=float, default=None, metavar="RHO",
                     help="progress lost per regressive second (default: measured on labels with progress, else 0.5)")
     add_cache_args(tr)
@@ -96,7 +99,7 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     add_label_args(ev)
     ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
     ev.add_argument("--json", type=Path, default=None, help="also write the metrics here")
-    ev.add_argument("--mode", choices=("expected", "argmax"), default="expected",
+    ev.add_argument("--mode", choices=progress.MODES, default="expected",
                     help="accumulate expected increments or argmax classes (default: expected)")
     ev.add_argument("--completion-threshold", type=float, default=0.5,
                     help="completion probability that counts as complete (default: 0.5)")
@@ -119,8 +122,6 @@ def recipe_values(args: argparse.Namespace) -> dict:
 
 def model_config(args: argparse.Namespace, preset, recipe: dict):
     """The ModelConfig the flags ask for (a bad value fails with the field's name)."""
-    from arm_ros.model.config import ModelConfig
-
     size = tuple(args.image_size or ((96, 72) if args.encoder == "cnn" else (224, 224)))
     return ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
                        rate_hz=args.rate_hz, d_model=recipe["d_model"], n_layers=recipe["n_layers"],

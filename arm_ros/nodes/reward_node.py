@@ -71,9 +71,10 @@ PARAMS = [
     Param("preset", DEFAULT_PRESET, "topic preset: a name in config/presets/ or a YAML file"),
     Param("transport", "", "raw | compressed for every camera; empty = whatever is published (raw if both)"),
     Param("rate_hz", 0.0, "tick rate in Hz; 0 = the checkpoint's (1 Hz for the paper's model)", 0.0, 1000.0),
-    Param("max_age", 0.5, "s; a tick is skipped when a stream's latest message is older", 0.001, 60.0),
-    Param("latency", 0.05, "s; tick t is evaluated at t + latency with what has arrived by then", 0.0, 10.0),
-    Param("stamp_source", "header", "message time: header (stamp) | receive (arrival)"),
+    Param("max_age", Sampling.max_age_s, "s; a tick is skipped when a stream's latest message is older", 0.001, 60.0),
+    Param("latency", Sampling.latency_s, "s; tick t is evaluated at t + latency with what has arrived by then",
+          0.0, 10.0),
+    Param("stamp_source", Sampling.stamp_source, "message time: header (stamp) | receive (arrival)"),
     Param("device", "cpu", "torch device: cpu | cuda"),
     Param("precision", "fp32", "encoder precision: fp32 | bf16 | fp16 (cuda) | int8 (openvino) | auto (the fastest "
           "this machine runs exactly enough; logged and recorded in model_id)"),
