@@ -16,9 +16,9 @@ from pathlib import Path
 
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
+from arm_ros.core.images import decode_image
 from arm_ros.core.presets import load_preset
 from arm_ros.io import EpisodeReader
-from arm_ros.io.images import decode_image
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, typestore
 from arm_ros.sim.record import EpisodeSpec, record_episode
 

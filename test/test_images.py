@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from arm_ros.core.errors import ImageError
-from arm_ros.io.images import RAW_ENCODINGS, decode_image
+from arm_ros.core.images import RAW_ENCODINGS, decode_image
 from arm_ros.io.writer import compressed_msg, image_msg
 from arm_ros.testing.synthetic import synthetic_frame
 
@@ -66,7 +66,7 @@ def test_jpeg_decodes_at_the_largest_scale_that_keeps_the_model_size(source, siz
     comes out as the full decode + resize would, within JPEG's own error."""
     import cv2
 
-    from arm_ros.io.images import _REDUCED, _reduced_flag, jpeg_size
+    from arm_ros.core.images import _REDUCED, _reduced_flag, jpeg_size
 
     rgb = synthetic_frame(2, *source)
     msg = compressed_msg(0, rgb, "jpeg")
@@ -80,7 +80,7 @@ def test_jpeg_decodes_at_the_largest_scale_that_keeps_the_model_size(source, siz
 
 
 def test_png_and_odd_jpeg_headers_decode_in_full():
-    from arm_ros.io.images import jpeg_size
+    from arm_ros.core.images import jpeg_size
 
     png = compressed_msg(0, synthetic_frame(1, 64, 48), "png")
     assert jpeg_size(np.frombuffer(png.data, np.uint8)) is None

@@ -22,7 +22,7 @@ import numpy as np
 from arm_ros.core.errors import ArmError, StateError
 from arm_ros.core.presets import CAMERAS, STATE_DIM, Preset, StateSource
 from arm_ros.core.time import DEFAULT_LATENCY_S, NS, max_age_ns, seconds
-from arm_ros.io.images import decode_image
+from arm_ros.core.images import decode_image
 
 STAMP_SOURCES = ("header", "receive")
 

@@ -16,10 +16,9 @@ from pathlib import Path
 
 from arm_ros.core.errors import BagError
 from arm_ros.core.time import NS
+from arm_ros.io.storage import COMPRESSED_SUFFIXES, STORAGE_SUFFIXES, file_span
 
 METADATA = "metadata.yaml"
-STORAGE_SUFFIXES = (".mcap", ".db3")
-COMPRESSED_SUFFIXES = (".mcap.zstd", ".db3.zstd")
 SPLIT_NAME = re.compile(r"(?P<stem>.+)_(?P<index>\d+)(?P<suffix>\.mcap|\.db3)")
 # consecutive split files: the next starts at most this long after the previous one's last message ...
 CHAIN_GAP_NS = NS
@@ -89,8 +88,6 @@ def _ambiguous(directory: Path, files: list[Path], why: str) -> BagError:
 
 def dir_layout(directory: Path) -> Layout:
     """Group a metadata-less directory's storage files into one recording or separate bags."""
-    from arm_ros.io.recording import file_span  # reading spans needs the storage readers
-
     files = storage_files(directory)
     if len(files) <= 1:  # a lone database is a recording whose recorder was killed; a lone .mcap a bag
         return Layout(files, []) if files and files[0].suffix == ".db3" else Layout([], files)

@@ -114,7 +114,7 @@ class EpisodeReader:
                     f"{self.preset.name!r}; bag has: {available}"
                 )
             streams[src.topic] = (src.topic, JOINT_STATE, conns)
-        if not self._reader.message_count:
+        if not self._reader.metadata.message_count:
             raise BagError(f"{self.path}: bag has no messages")
         for topic, _, conns in streams.values():
             if not sum(c.msgcount for c in conns):
@@ -123,20 +123,20 @@ class EpisodeReader:
 
     @property
     def start_ns(self) -> int:
-        return self._reader.start_time
+        return self._reader.metadata.start_time
 
     @property
     def end_ns(self) -> int:
         """The last message's log time, or, past a silence a damaged time stamp leaves, the last before it."""
         if self._end_ns is None:
-            self._end_ns = self._last_before_silence(self._reader.end_time - 1)  # end_time: one past the last
+            self._end_ns = self._last_before_silence(self._reader.metadata.end_time - 1)  # one past the last
         return self._end_ns
 
     def _last_before_silence(self, end_ns: int) -> int:
         """`end_ns`, unless the episode spans more than MAX_SPAN_NS and its messages fall silent for more
         than MAX_SILENCE_NS first (one log time of 2106 among those of today): then the last message
         before that silence, with a damage warning. Reads message times only for such long spans."""
-        start_ns = self._reader.start_time
+        start_ns = self._reader.metadata.start_time
         if end_ns - start_ns <= MAX_SPAN_NS:
             return end_ns
         last = None

@@ -6,112 +6,30 @@ found by name or by chained time ranges, see `discover.recording_files`), or one
 Connections are matched across files by topic and type, never by the QoS profiles metadata.yaml
 records: C++ rosbag2 and other writers store them differently there and in the files' own channel
 records, and a mismatch must not hide messages. What metadata.yaml says that the files contradict
-becomes a warning; a file whose index or tail is damaged is salvaged up to the damage. The input
-files are only read (compressed files are decompressed into a temporary directory).
+becomes a warning; a file whose index or tail is damaged is salvaged up to the damage (each file is
+opened by `io.storage`). The input files are only read (compressed files are decompressed into a
+temporary directory).
 """
 from __future__ import annotations
 
 import heapq
-import shutil
-import sys
 import tempfile
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path, PurePath
 
 import yaml
-from rosbags.rosbag2.metadata import parse_qos
-from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+from rosbags.rosbag2.metadata import ReaderMetadata, parse_qos
 
 from arm_ros.core.errors import ArmError, BagError
-from arm_ros.core.time import NS, seconds
+from arm_ros.core.time import seconds
 from arm_ros.io.discover import METADATA, compressed_files, recording_files, reindex_hint
-from arm_ros.io.mcap_chunks import ChunkedMcapReader
-from arm_ros.io.salvage import Conn, SalvagedBag, salvage_file
-
-if sys.version_info >= (3, 14):
-    from compression import zstd
-else:
-    from backports import zstd
-
-ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # a zstd frame; CDR starts with 00 00 or 00 01, so this never clashes
-STORAGE_READERS = {".mcap": ChunkedMcapReader, ".db3": Sqlite3Reader}
+from arm_ros.io.salvage import Conn
+from arm_ros.io.storage import STORAGE_SUFFIXES, Part, decompress_to, one_line, open_storage, uncompressed
 
 
 class BagDamage(BagError):
     """A storage file became unreadable while its messages were being read (names file and time)."""
-
-
-@dataclass
-class Part:
-    """One storage file of a recording: its reader and how its channels map onto the recording's."""
-
-    path: Path
-    storage: ChunkedMcapReader | Sqlite3Reader | SalvagedBag
-    conn_of: dict[int, Conn] = field(default_factory=dict)  # storage channel id -> recording connection
-
-    @property
-    def start_ns(self) -> int:
-        return self.storage.metadata.start_time
-
-    @property
-    def stop_ns(self) -> int:
-        """One past the last message, as rosbags counts."""
-        return self.storage.metadata.end_time
-
-    @property
-    def message_count(self) -> int:
-        return self.storage.metadata.message_count
-
-
-def one_line(exc: BaseException, path: Path) -> str:
-    """An exception's text on one line without `path` (the caller's message names it once)."""
-    text = str(exc).replace(repr(str(path)), "").replace(str(path), "")
-    text = " ".join(text.split()).replace(" :", ":").replace(" .", ".")
-    return text or type(exc).__name__
-
-
-def open_storage(path: Path) -> tuple[ChunkedMcapReader | Sqlite3Reader | SalvagedBag, str | None]:
-    """A storage file's reader, and a damage note when only its readable part could be salvaged."""
-    if path.suffix not in STORAGE_READERS:
-        raise BagError(f"{path}: not a .mcap or .db3 storage file")
-    try:
-        storage = STORAGE_READERS[path.suffix](path)
-        storage.open()
-        return storage, None
-    except Exception as exc:  # rosbags, apsw and the decompressors raise several types for damaged files
-        problem = one_line(exc, path)
-    salvaged = salvage_file(path)
-    if salvaged is None:
-        raise BagError(f"{path}: cannot open bag: {problem}")
-    first, last = salvaged.start_time, salvaged.end_time - 1
-    return salvaged, (f"{path}: damaged ({problem}; {salvaged.error or 'no index'}); the episode is cut to the "
-                      f"{(last - first) / NS:.1f} s that can be read: {salvaged.message_count} messages from "
-                      f"{seconds(first)} to {seconds(last)}")
-
-
-def decompress_to(path: Path, directory: Path) -> Path:
-    """A zstd-compressed storage file decompressed into `directory` (named without `.zstd`)."""
-    dest = directory / path.name.removesuffix(".zstd")
-    try:
-        with path.open("rb") as src, zstd.open(src, "rb") as z, dest.open("wb") as f:
-            shutil.copyfileobj(z, f)
-    except (OSError, zstd.ZstdError, EOFError) as exc:
-        raise BagError(f"{path}: cannot decompress (zstd): {one_line(exc, path)}") from None
-    return dest
-
-
-def file_span(path: Path) -> tuple[int, int] | None:
-    """(first, one past the last) message time of a storage file; None when it holds no readable message."""
-    try:
-        storage, _ = open_storage(path)
-    except BagError:
-        return None
-    try:
-        part = Part(path, storage)
-        return (part.start_ns, part.stop_ns) if part.message_count else None
-    finally:
-        storage.close()
 
 
 @dataclass
@@ -147,14 +65,14 @@ def read_metadata(path: Path) -> Metadata:
 
 
 class Recording:
-    """The messages of a recording's storage files in one time order, with the Reader interface
-    EpisodeReader uses (connections, messages, start_time, end_time, message_count, close).
+    """The messages of a recording's storage files in one time order: a `storage.StorageReader` over
+    all of them, which EpisodeReader, the player and the fragment cutter read.
 
     `warnings` are what metadata.yaml and the files disagree on; `notices` what changes the episode a
     user gets (a file cut by damage, files grouped into one recording without metadata.yaml).
     """
 
-    def __init__(self, path: Path, files: list[Path], metadata: Metadata | None, notices: list[str]) -> None:
+    def __init__(self, path: Path, files: list[Path], yaml_meta: Metadata | None, notices: list[str]) -> None:
         self.path = path
         self.warnings: list[str] = []
         self.notices = list(notices)
@@ -162,7 +80,7 @@ class Recording:
         self.parts: list[Part] = []
         self._tmp: tempfile.TemporaryDirectory | None = None
         try:
-            for file in self._storage_paths(files, metadata):
+            for file in self._storage_paths(files, yaml_meta):
                 storage, note = open_storage(file)
                 self.parts.append(Part(file, storage))
                 if note:
@@ -172,12 +90,12 @@ class Recording:
             self.close()
             raise
         self.connections = self._unify()
-        if metadata is not None:
-            self._check_metadata(metadata)
+        if yaml_meta is not None:
+            self._check_metadata(yaml_meta)
 
-    def _storage_paths(self, files: list[Path], metadata: Metadata | None) -> list[Path]:
+    def _storage_paths(self, files: list[Path], yaml_meta: Metadata | None) -> list[Path]:
         """The files to open: per-file zstd compression is undone into a temporary directory."""
-        if metadata is None or metadata.compression_mode != "file":
+        if yaml_meta is None or yaml_meta.compression_mode != "file":
             return files
         self._tmp = tempfile.TemporaryDirectory(prefix="arm_ros_zstd_")
         return [decompress_to(file, Path(self._tmp.name)) for file in files]
@@ -194,13 +112,13 @@ class Recording:
             part.conn_of = {c.id: keyed[(c.topic, c.msgtype)] for c in part.storage.connections}
         return list(keyed.values())
 
-    def _check_metadata(self, metadata: Metadata) -> None:
+    def _check_metadata(self, yaml_meta: Metadata) -> None:
         """Say what metadata.yaml claims that the files contradict; the files win. Counts are not
         compared when a file was cut (its notice says so already)."""
         meta_path = self.path / METADATA
         by_key = {(c.topic, c.msgtype): c for c in self.connections}
         counts, qos_differs = [], []
-        for (topic, msgtype), (count, qos) in metadata.topics.items():
+        for (topic, msgtype), (count, qos) in yaml_meta.topics.items():
             conn = by_key.get((topic, msgtype))
             if conn is None:
                 if count:
@@ -214,7 +132,7 @@ class Recording:
         if counts:
             self.warnings.append(f"{meta_path}: wrong message counts: {', '.join(counts)}; reading the files")
         if qos_differs:
-            which = f"all {len(qos_differs)} topics" if len(qos_differs) == len(metadata.topics) > 1 else \
+            which = f"all {len(qos_differs)} topics" if len(qos_differs) == len(yaml_meta.topics) > 1 else \
                 ", ".join(qos_differs)
             self.warnings.append(f"{meta_path}: the offered QoS profiles of {which} differ from the files' "
                                  "channel records; read by topic and type")
@@ -228,18 +146,15 @@ class Recording:
                     return ext.offered_qos_profiles
         return []
 
-    # -- the Reader interface -------------------------------------------------------------------
+    # -- the StorageReader interface ------------------------------------------------------------
     @property
-    def start_time(self) -> int:
-        return min((p.start_ns for p in self.parts if p.message_count), default=0)
-
-    @property
-    def end_time(self) -> int:
-        return max((p.stop_ns for p in self.parts if p.message_count), default=0)
-
-    @property
-    def message_count(self) -> int:
-        return sum(p.message_count for p in self.parts)
+    def metadata(self) -> ReaderMetadata:
+        """The time range over the files that hold messages (end_time: one past the last) and the count."""
+        timed = [p for p in self.parts if p.message_count]
+        start = min((p.start_ns for p in timed), default=0)
+        end = max((p.stop_ns for p in timed), default=0)
+        return ReaderMetadata(end - start, start, end, sum(p.message_count for p in self.parts), None, None, None,
+                              None)
 
     def messages(self, connections: Collection[Conn] = (), start: int | None = None,
                  stop: int | None = None) -> Iterator[tuple[Conn, int, bytes]]:
@@ -262,7 +177,7 @@ class Recording:
         try:
             for conn, t_ns, raw in part.storage.messages(own, start, stop):
                 last = t_ns
-                yield part.conn_of[conn.id], t_ns, _uncompressed(bytes(raw))
+                yield part.conn_of[conn.id], t_ns, uncompressed(bytes(raw))
         except ArmError:
             raise
         except Exception as exc:  # a damaged chunk or page: rosbags, apsw, lz4 and zstd raise their own types
@@ -284,32 +199,20 @@ class Recording:
             self._tmp = None
 
 
-def _uncompressed(raw: bytes) -> bytes:
-    """A message's CDR bytes: rosbag2's per-message zstd undone (recognised by the frame's magic, so it
-    needs no metadata). A frame that does not decompress is passed on as it is: it then fails to
-    deserialize like any other damaged message, which skips its tick, instead of ending the episode."""
-    if raw[:4] != ZSTD_MAGIC:
-        return raw
-    try:
-        return zstd.decompress(raw)
-    except zstd.ZstdError:
-        return raw
-
-
 def open_recording(path: str | Path) -> Recording:
     """Open a bag directory or storage file as one Recording; BagError (one line, naming the file) if it
     cannot be read at all."""
     path = Path(path)
     if path.is_file():
-        if path.suffix not in STORAGE_READERS:
+        if path.suffix not in STORAGE_SUFFIXES:
             raise BagError(f"{path}: not a bag (expected a rosbag2 directory, a .mcap or a .db3 file)")
         return Recording(path, [path], None, [])
     if not path.is_dir():
         raise BagError(f"{path}: no such file or directory")
     if not (path / METADATA).is_file():
         return _without_metadata(path)
-    metadata = read_metadata(path)
-    files = [path / name for name in metadata.files]
+    yaml_meta = read_metadata(path)
+    files = [path / name for name in yaml_meta.files]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
         present = ", ".join(sorted(p.name for p in path.iterdir() if p.name != METADATA)) or "nothing"
@@ -317,7 +220,7 @@ def open_recording(path: str | Path) -> Recording:
                        f"missing (the directory holds: {present})")
     if not files:
         raise BagError(f"{path / METADATA}: lists no storage files")
-    return Recording(path, files, metadata, [])
+    return Recording(path, files, yaml_meta, [])
 
 
 def _without_metadata(path: Path) -> Recording:

@@ -19,7 +19,7 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import BagError
 from arm_ros.io.discover import METADATA, compressed_files, recording_files, storage_files
-from arm_ros.io.recording import ZSTD_MAGIC, Part, decompress_to, open_storage
+from arm_ros.io.storage import ZSTD_MAGIC, Part, decompress_to, open_storage
 from arm_ros.io.typestore import typestore
 
 

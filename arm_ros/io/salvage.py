@@ -2,8 +2,8 @@
 lost chunk or page).
 
 rosbags needs an MCAP footer and an intact sqlite3 file; when opening one fails, these readers scan
-the file from the start and keep every message up to the first damaged record (`io.recording` does
-this per file of a recording). They read the file only (sqlite3 opens it immutable), never repair
+the file from the start and keep every message up to the first damaged record (`io.storage.open_storage`
+does this per file of a recording). They read the file only (sqlite3 opens it immutable), never repair
 or touch it.
 """
 from __future__ import annotations
@@ -30,19 +30,17 @@ class Conn:
 
 
 class SalvagedBag:
-    """In-memory messages of a damaged storage file, with the interface of rosbags' storage readers
-    that a Recording uses (connections, metadata, messages, close)."""
+    """In-memory messages of a damaged storage file: a `storage.StorageReader`, as rosbags' storage
+    readers are, so a Recording reads it like any other of its files."""
 
     def __init__(self, connections: list[Conn], messages: list[tuple[int, int, bytes]], error: str) -> None:
         self.connections = connections
         self._messages = sorted(messages, key=lambda m: m[1])  # (conn id, log time, raw)
         self._times = [m[1] for m in self._messages]
         self.error = error
-        self.message_count = len(messages)
-        self.start_time = self._times[0] if messages else 0
-        self.end_time = self._times[-1] + 1 if messages else 0
-        self.metadata = ReaderMetadata(self.end_time - self.start_time, self.start_time, self.end_time,
-                                       self.message_count, None, None, None, None)
+        start = self._times[0] if messages else 0
+        end = self._times[-1] + 1 if messages else 0  # one past the last, as rosbags counts
+        self.metadata = ReaderMetadata(end - start, start, end, len(messages), None, None, None, None)
 
     def messages(self, connections: Collection[Conn], start: int | None = None,
                  stop: int | None = None) -> Iterator[tuple[Conn, int, bytes]]:
@@ -104,4 +102,4 @@ def salvage_sqlite3(path: Path) -> SalvagedBag:
 def salvage_file(path: Path) -> SalvagedBag | None:
     """Salvage one .mcap or .db3 file; None when nothing readable is found."""
     bag = salvage_mcap(path) if path.suffix == ".mcap" else salvage_sqlite3(path)
-    return bag if bag.message_count else None
+    return bag if bag.metadata.message_count else None

@@ -14,7 +14,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from arm_ros.core.atomic import atomic_path
-from arm_ros.io.images import encode_jpeg, encode_png, to_raw
+from arm_ros.core.images import encode_jpeg, encode_png, to_raw
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, header, typestore
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}

@@ -20,12 +20,12 @@ import numpy as np
 from tqdm import tqdm
 
 from arm_ros.core.errors import ArmError
+from arm_ros.core.images import encode_png
 from arm_ros.core.labels import EpisodeLabels, load_labels, write_labels
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io.discover import bag_name, find_bags
-from arm_ros.io.images import encode_png
 from arm_ros.pipeline.cache import EpisodeSteps, read_steps
 
 if TYPE_CHECKING:  # torch is imported only when a model is given

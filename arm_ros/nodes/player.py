@@ -62,7 +62,7 @@ class BagPlayer(Node):
 
     def play(self) -> int:
         """Publish everything in bag-time order; return the number of messages sent."""
-        start_bag = self.reader.start_time
+        start_bag = self.reader.metadata.start_time
         start_wall = time.monotonic()
         sent = 0
         self._publish_clock(start_bag)
