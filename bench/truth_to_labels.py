@@ -1,4 +1,4 @@
-"""What a person would label, from the sim's ground truth: tri-state + success only (the README's
+"""What a person would label, from the sim's ground truth: tri-state + success only (docs/training.md's
 cold-start check).
 
 For each `<bag>.truth.json` in FOLDER, write `OUT/<bag>.labels.json` with source "human", the

@@ -135,7 +135,7 @@ def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 # Seeds whose earlier miss (grip site 4.5-7 cm from the cube) caught the cube by its edge and
-# carried it: 804, 809 and 819 of the README's cold-start check (slowdown 2.7-3.3), 9 and 519 of the
+# carried it: 804, 809 and 819 of docs/training.md's cold-start check (slowdown 2.7-3.3), 9 and 519 of the
 # default-rig data (`arm sim record`'s default slowdown 1-2); and two others. ARM_SIM_WIDE=1 runs
 # every seed of the cold-start check (700-739, 800-829), 0-29 and 900-909 at its slowdowns, and the
 # default-rig data's seeds (0-99, 500-524) at 1-2, each as a miss.

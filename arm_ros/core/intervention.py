@@ -21,7 +21,7 @@ REQUEST, CLEAR, TAKEOVER_START, TAKEOVER_END = 0, 1, 2, 3  # InterventionEvent.K
 @dataclass
 class MonitorConfig:
     """Defaults tuned on the sim training episodes (`arm monitor data/sim_train ...`): every episode
-    with a regression flagged, no request in clean ones; see README for held-out figures."""
+    with a regression flagged, no request in clean ones; docs/dagger.md has the held-out figures."""
 
     regress_k: int = 2
     regress_n: int = 3

@@ -9,7 +9,7 @@ the fingertips for the IK. Bodies, joints, actuators and contacts are untouched.
 Where the cameras sit is a `Rig`. `default` is the rig the sample bags and the bundled model were
 recorded with; `moved` puts every camera elsewhere (the overhead camera to the robot's right and
 lower, the wrist cameras nearer the fingers, turned and narrower), for checking that a
-model trained on one rig is not needed on another (the README's cold-start check).
+model trained on one rig is not needed on another (docs/training.md's cold-start check).
 """
 from __future__ import annotations
 

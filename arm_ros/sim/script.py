@@ -116,7 +116,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
     if variant == "miss":
         # Beside the cube along x (the fingers close along y): the grip site 7.5-9.5 cm from the
         # cube's centre, 5.5-7.5 cm from its face. Offsets of 4.5-6.5 cm sometimes caught the cube by
-        # its edge and carried it (held-out seeds 804, 809 and 819 of the README's cold-start check).
+        # its edge and carried it (held-out seeds 804, 809 and 819 of docs/training.md's cold-start check).
         off = rng.uniform(MISS_OFFSET[0], MISS_OFFSET[1]) * rng.choice([-1, 1])
         side = rng.uniform(-0.02, 0.02)
         missed = [Segment(1.5 * k, _cube((off, side, 0.10), "pick_aligned", OPEN)),
