@@ -19,3 +19,5 @@ reward_node:
     camera_queue_depth: 10    # subscription queue per camera topic (messages)
     state_queue_depth: 50     # subscription queue per joint-state topic (messages)
     early_encode: true        # encode a tick's frames halfway through `latency`; reused when none arrives later
+    progress_mode: expected   # expected | argmax (as `arm annotate --progress-mode`)
+    completion_threshold: 0.5 # completion probability that counts as complete (snaps progress to 1 once held)

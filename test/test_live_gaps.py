@@ -1,4 +1,4 @@
-"""One causal rule for gaps, the same offline (MIMO and causal annotation) and live (CausalSession),
+"""One causal rule for gaps, the same offline (MIMO and causal annotation) and live (CausalScorer),
 and the live node's bookkeeping: tick schedule, clock jumps, stream buffers, transport choice."""
 from __future__ import annotations
 
@@ -10,16 +10,12 @@ from arm_ros.core.sampling import Record
 from arm_ros.core.time import NS
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE
 from arm_ros.model.checkpoint import save_checkpoint
-from arm_ros.nodes.live import ClockWatch, StreamBuffers, TickSchedule, choose_transport
-from arm_ros.pipeline.annotate import (
-    AnnotateOptions,
-    EpisodeAnnotation,
-    causal_predictions,
-    mimo_predictions,
-    reward_messages,
-)
+from arm_ros.nodes.live import ClockWatch, EarlyEncoding, StreamBuffers, TickSchedule, choose_transport
+from arm_ros.pipeline.annotate import AnnotateOptions, causal_predictions, mimo_predictions
+from arm_ros.pipeline.annotation import EpisodeAnnotation, reward_messages
 from arm_ros.pipeline.cache import EpisodeSteps
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import Engine, load_engine
+from arm_ros.pipeline.scorer import CausalScorer
 
 MS = NS // 1000
 # valid (1) / invalid (0) ticks: no gap, single gaps, a 3 s gap, a lone valid tick, gaps at the ends;
@@ -32,7 +28,7 @@ PATTERNS = ["111111111111", "1111110111", "1101111111", "1110001111111", "010110
 def engine(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "small"
     save_checkpoint(small_model(), path)
-    return Engine(path)
+    return load_engine(path)
 
 
 def episode(engine: Engine, valid: np.ndarray) -> tuple[np.ndarray, EpisodeSteps]:
@@ -93,13 +89,13 @@ def test_window_stamps_list_only_the_window_after_a_gap(engine, mode):
     assert int(steps.tick_ns[6]) not in windows
 
 
-def test_session_starts_a_new_window_when_ticks_are_skipped(engine):
+def test_scorer_starts_a_new_window_when_ticks_are_skipped(engine):
     feats, steps = episode(engine, np.ones(6, bool))
-    session = engine.session()
-    outs = [session.push(feats[t], steps.state[t], t, tick=t) for t in (0, 1, 2)]
-    assert outs[0][0] is None and outs[2][0] is not None
-    assert session.push(feats[5], steps.state[5], 5, tick=5)[0] is None  # ticks 3, 4 never computed
-    assert session.window_stamps_ns == [5] and session.window_start == 5
+    scorer = CausalScorer(engine)
+    outs = [scorer.push(feats[t], steps.state[t], t, tick=t) for t in (0, 1, 2)]
+    assert outs[0].probs is None and outs[2].probs is not None
+    after = scorer.push(feats[5], steps.state[5], 5, tick=5)  # ticks 3, 4 never computed
+    assert after.probs is None and after.window_stamps_ns == (5,) and after.window_start == 5
 
 
 def test_schedule_takes_the_latest_due_tick():
@@ -128,6 +124,17 @@ def test_schedule_offers_the_next_tick_early_halfway_through_the_allowance():
     assert s.early(10 * NS + 50 * MS) is None  # due now: no longer early
     assert s.due(10 * NS + 50 * MS) == (0, 10 * NS, 0)
     assert s.early(10 * NS + 60 * MS) is None and s.early(11 * NS + 30 * MS) == (1, 11 * NS)
+
+
+def test_early_encoding_is_reused_only_for_its_tick_and_the_same_frames():
+    frames = np.zeros((1, 3, 4, 4, 3), np.uint8)
+    early = EarlyEncoding(3, 10 * NS, frames, np.ones(8, np.float32))
+    assert early.reusable(3, 10 * NS, frames.copy())
+    assert not early.reusable(4, 10 * NS, frames) and not early.reusable(3, 11 * NS, frames)
+    later = frames.copy()
+    later[0, 1, 0, 0, 0] = 1  # a camera's frame arrived after the early encoding
+    assert not early.reusable(3, 10 * NS, later)
+    assert not EarlyEncoding(3, 10 * NS, None, None).reusable(3, 10 * NS, frames)  # the tick was not valid yet
 
 
 def test_clock_watch_sees_jumps_not_jitter():

@@ -28,7 +28,7 @@ from arm_ros.model.openvino import TowerCache, calibrate_int8, ov_version
 from arm_ros.pipeline import backends
 from arm_ros.pipeline.backends import UserSteps, auto_precision, calibration_steps, cpu_info, fallbacks
 from arm_ros.pipeline.cache import read_encoded, read_steps
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.testing.clip_random import save_random_clip
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
@@ -51,7 +51,7 @@ def user(trossen) -> UserSteps:
 
 @pytest.fixture(scope="module")
 def reference(clip_ckpt) -> Engine:
-    return Engine(clip_ckpt)
+    return load_engine(clip_ckpt)
 
 
 def fresh_copy(ckpt: Path, dest: Path) -> Path:
@@ -97,11 +97,11 @@ def test_impossible_choices_are_refused(backend, precision, device, match):
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "int8"])
 def test_every_precision_passes_the_gate_and_matches_torch(clip_ckpt, user, reference, trossen, precision):
-    engine = Engine(clip_ckpt, encoder_backend="openvino", precision=precision, calibration=lambda cfg: user)
-    assert engine.precision == precision and engine.ov_encoder.gate.passed, engine.backend_notes
+    engine = load_engine(clip_ckpt, encoder_backend="openvino", precision=precision, calibration=lambda cfg: user)
+    assert engine.encoder.precision == precision and engine.encoder.gate.passed, engine.encoder.notes
     assert engine.model_id == f"{reference.model_id}+openvino-{precision}"
-    assert engine.encoder_id != reference.encoder_id  # features cached per backend and precision
-    hint = engine.ov_encoder.tower.compiled.get_property("INFERENCE_PRECISION_HINT")
+    assert engine.encoder.id != reference.encoder.id  # features cached per backend and precision
+    hint = engine.encoder.tower.compiled.get_property("INFERENCE_PRECISION_HINT")
     assert hint.get_type_name() == ("bf16" if precision == "bf16" and NATIVE_BF16 else "f32")
     steps = read_steps(BAG, trossen, (32, 32))
     got, want = engine.encode(steps.images), reference.encode(steps.images)
@@ -114,10 +114,10 @@ def test_int8_calibrated_on_black_frames_is_refused(clip_ckpt, user, reference, 
     cache = TowerCache.for_checkpoint(ckpt, reference.cfg.clip_path, (32, 32))
     black = np.zeros((32 * 3, 32, 32, 3), np.uint8)
     calibrate_int8(cache, reference.model.encoder, (32, 32), black, 3, ["all black"])  # deliberately broken
-    engine = Engine(ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
+    engine = load_engine(ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
     fallback = "bf16" if NATIVE_BF16 else "fp32"
-    assert engine.precision == fallback and engine.model_id.endswith(f"+openvino-{fallback}")
-    refusal = engine.backend_notes[0]
+    assert engine.encoder.precision == fallback and engine.model_id.endswith(f"+openvino-{fallback}")
+    refusal = engine.encoder.notes[0]
     assert "openvino int8 refused by the equivalence gate: lowest cosine vs torch fp32" in refusal
     assert f"using openvino {fallback}" in refusal
     cosine = float(refusal.split("torch fp32 ")[1].split()[0])
@@ -128,33 +128,33 @@ def test_calibration_refuses_blank_frames(clip_ckpt, reference, tmp_path):
     ckpt = fresh_copy(clip_ckpt, tmp_path / "blank")
     blank = UserSteps(np.zeros((20, 3, 32, 32, 3), np.uint8), np.zeros((20, 14), np.float32), ["capped lens"])
     with pytest.raises(ArmError, match="blank"):
-        backends.calibrate(reference, ckpt, blank)
+        backends.calibrate(reference.model, ckpt, blank)
 
 
 def test_int8_without_calibration_falls_back_and_says_how_to_calibrate(clip_ckpt, tmp_path):
     ckpt = fresh_copy(clip_ckpt, tmp_path / "uncalibrated")
-    engine = Engine(ckpt, encoder_backend="openvino", precision="int8")
-    assert engine.precision == ("bf16" if NATIVE_BF16 else "fp32") and engine.ov_encoder is not None
-    assert "no int8 calibration cached" in engine.backend_notes[0]
-    assert f"arm calibrate BAGS --model {ckpt}" in engine.backend_notes[0]
+    engine = load_engine(ckpt, encoder_backend="openvino", precision="int8")
+    assert engine.encoder.precision == ("bf16" if NATIVE_BF16 else "fp32") and engine.encoder.backend == "openvino"
+    assert "no int8 calibration cached" in engine.encoder.notes[0]
+    assert f"arm calibrate BAGS --model {ckpt}" in engine.encoder.notes[0]
 
 
 def test_cache_beside_the_checkpoint_is_keyed_and_reused(clip_ckpt, user):
-    Engine(clip_ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
+    load_engine(clip_ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
     root = clip_ckpt / "openvino"
     names = {p.name for p in root.iterdir()}
-    encoder = TowerCache.for_checkpoint(clip_ckpt, Engine(clip_ckpt).cfg.clip_path, (32, 32)).encoder
+    encoder = TowerCache.for_checkpoint(clip_ckpt, load_engine(clip_ckpt).cfg.clip_path, (32, 32)).encoder
     assert {f"{encoder}-fp32-{ov_version()}", f"{encoder}-int8-{ov_version()}", f"{encoder}-frames.npz",
             "blobs"} <= names
     assert any((root / "blobs").iterdir())  # OpenVINO's compiled blobs: a restart loads instead of compiling
     graphs = {p: p.stat().st_mtime_ns for p in root.glob("*/model.xml")}
-    Engine(clip_ckpt, encoder_backend="openvino", precision="int8")  # no calibration given: the cached one
+    load_engine(clip_ckpt, encoder_backend="openvino", precision="int8")  # no calibration given: the cached one
     assert {p: p.stat().st_mtime_ns for p in root.glob("*/model.xml")} == graphs
 
 
 def test_cnn_checkpoint_on_openvino_is_refused():
     with pytest.raises(ArmError, match="openvino backend runs CLIP's frozen vision tower"):
-        Engine(resolve_model(None), encoder_backend="openvino")
+        load_engine(resolve_model(None), encoder_backend="openvino")
 
 
 def test_arm_calibrate(clip_ckpt, tmp_path, capsys):
@@ -162,7 +162,7 @@ def test_arm_calibrate(clip_ckpt, tmp_path, capsys):
     rc = main(["calibrate", str(BAG), "--model", str(ckpt), "--preset", "trossen_aloha", "--cache", str(tmp_path)])
     out = capsys.readouterr().out
     assert rc == 0 and "calibrated on 21 of 26 steps from 1 bag(s)" in out and "equivalence gate passed" in out
-    assert (ckpt / "openvino" / f"{TowerCache.for_checkpoint(ckpt, Engine(ckpt).cfg.clip_path, (32, 32)).encoder}"
+    assert (ckpt / "openvino" / f"{TowerCache.for_checkpoint(ckpt, load_engine(ckpt).cfg.clip_path, (32, 32)).encoder}"
             f"-int8-{ov_version()}" / "model.xml").is_file()
     rc = main(["calibrate", str(BAG), "--model", str(resolve_model(None)), "--preset", "trossen_aloha"])
     err = capsys.readouterr().err
@@ -190,17 +190,18 @@ def test_decode_thread_feeds_the_encoder_chunk_by_chunk(reference, trossen, tmp_
     assert [len(c) for c in chunks] == [8, 8, 8, 2]
     assert np.array_equal(np.concatenate(chunks), steps.images) and np.array_equal(streamed.images, steps.images)
     assert streamed.warnings == steps.warnings and np.array_equal(streamed.state, steps.state)
-    got, feats = read_encoded(BAG, trossen, reference, Sampling(), cache_dir=tmp_path)
+    got, feats = read_encoded(BAG, trossen, reference.encoder, Sampling(), cache_dir=tmp_path)
     assert np.array_equal(got.images, steps.images) and np.allclose(feats, reference.encode(steps.images), atol=1e-6)
-    again, cached = read_encoded(BAG, trossen, reference, Sampling(), cache_dir=tmp_path)  # both caches hit
+    again, cached = read_encoded(BAG, trossen, reference.encoder, Sampling(), cache_dir=tmp_path)  # both caches hit
     assert np.array_equal(cached, feats) and np.array_equal(again.images, steps.images)
 
 
 def test_openvino_streams_queue_chunks_in_order(clip_ckpt, user, reference, trossen, tmp_path):
     """Two single-threaded streams take the parts of uneven chunks as they come free: the features
     still come back in the steps' order, the same as one call and as read_encoded's."""
-    engine = Engine(clip_ckpt, encoder_backend="openvino", precision="fp32", threads=2, calibration=lambda cfg: user)
-    assert engine.ov_encoder.tower.streams == 2 and engine.ov_encoder.tower.requests == 2
+    engine = load_engine(clip_ckpt, encoder_backend="openvino", precision="fp32", threads=2,
+                         calibration=lambda cfg: user)
+    assert engine.encoder.tower.streams == 2 and engine.encoder.tower.requests == 2
     steps = read_steps(BAG, trossen, (32, 32))
     encoding = engine.encoding()
     bounds = [0, 1, 4, 5, 13, len(steps)]
@@ -210,7 +211,7 @@ def test_openvino_streams_queue_chunks_in_order(clip_ckpt, user, reference, tros
     want = reference.encode(steps.images)
     assert feats.shape == want.shape and cosines(feats, want).min() >= backends.GATE_MIN_COSINE
     assert np.allclose(feats, engine.encode(steps.images), atol=1e-5)
-    _, streamed = read_encoded(BAG, trossen, engine, Sampling(), cache_dir=None)
+    _, streamed = read_encoded(BAG, trossen, engine.encoder, Sampling(), cache_dir=None)
     assert np.allclose(streamed, feats, atol=1e-5)
     assert engine.encoding().features().shape == (0, want.shape[1])
 
@@ -229,10 +230,10 @@ def test_an_error_in_the_encoder_stops_the_decode_thread(trossen):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "auto"])
 def test_cuda_path(clip_ckpt, reference, trossen, precision):
-    engine = Engine(clip_ckpt, device="cuda", precision=precision)
+    engine = load_engine(clip_ckpt, device="cuda", precision=precision)
     steps = read_steps(BAG, trossen, (32, 32))
     assert cosines(engine.encode(steps.images), reference.encode(steps.images)).min() >= 0.99
-    assert engine.model_id.endswith(f"+torch-{engine.precision}-cuda")
+    assert engine.model_id.endswith(f"+torch-{engine.encoder.precision}-cuda")
 
 
 def test_reward_node_runs_clip_on_openvino(rclpy_context, clip_ckpt, user, trossen, tmp_path):
@@ -242,20 +243,20 @@ def test_reward_node_runs_clip_on_openvino(rclpy_context, clip_ckpt, user, tross
     from arm_ros.nodes.reward_node import PARAMS, LiveReward
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
 
-    Engine(clip_ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
+    load_engine(clip_ckpt, encoder_backend="openvino", precision="int8", calibration=lambda cfg: user)
     node, threads = rclpy_context.create_node("reward_node_openvino"), torch.get_num_threads()
     params = {p.name: p.default for p in PARAMS} | {"model_path": str(clip_ckpt), "preset": "trossen_aloha",
                                                     "encoder_backend": "openvino", "precision": "auto"}
     live = LiveReward(node, params)
     try:
-        assert live.engine.model_id.endswith(f"+openvino-{live.engine.precision}") and live.engine.ov_encoder
+        assert live.engine.model_id.endswith(f"+openvino-{live.engine.encoder.precision}")
         assert torch.get_num_threads() == max(1, len(os.sched_getaffinity(0)) - 1)
         with EpisodeReader(BAG, trossen, image_size=(32, 32)) as reader:
             for tick in reader.ticks():
                 live.compute(tick)
         (offline,), _ = annotate([BAG], tmp_path / "out", live.engine, trossen,
                                  AnnotateOptions(mode="causal", plots=False, mcap=False))
-        assert abs(live.progress.value - offline.progress[-1]) < 1e-5
+        assert abs(live.scorer.progress - offline.progress[-1]) < 1e-5
     finally:
         live.destroy()
         node.destroy_node()

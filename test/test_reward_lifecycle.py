@@ -1,13 +1,18 @@
 """The managed reward node driven over DDS with lifecycle_msgs services (configure loads the model,
-activate subscribes and ticks, deactivate stops), and every node parameter described as
+activate subscribes and ticks, deactivate stops), its publishers and timer made by configure with the
+lifecycle API and released by cleanup and shutdown, and every node parameter described as
 `ros2 param describe` shows it."""
 from __future__ import annotations
 
 import pytest
 from conftest import spin_until
+from test_model import small_model
 from test_reward_node import FakeRobot, start_node, stop
 
+from arm_ros.model.checkpoint import save_checkpoint
+
 NODE = "/reward_node"
+OUTPUTS = {f"{NODE}/reward", f"{NODE}/advantage", f"{NODE}/completion", f"{NODE}/progress", "/diagnostics"}
 
 
 def call(node, srv_type, name: str, request):
@@ -109,3 +114,37 @@ def test_monitor_and_annotator_parameters_are_described(rclpy_context, tmp_path,
             assert_described(node.describe_parameters([p.name for p in module.PARAMS]), module.PARAMS)
         finally:
             node.destroy_node()
+
+
+def test_lifecycle_publishers_and_timer_exist_only_while_configured(rclpy_context, tmp_path):
+    from rclpy.lifecycle import LifecyclePublisher, TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+
+    from arm_ros.nodes.reward_lifecycle import RewardLifecycleNode
+
+    ok = TransitionCallbackReturn.SUCCESS
+    node = RewardLifecycleNode()
+    try:
+        node.set_parameters([Parameter("model_path", value=str(save_checkpoint(small_model(), tmp_path / "m")))])
+
+        def outputs() -> dict[str, object]:
+            return {pub.topic_name: pub for pub in node.publishers if pub.topic_name in OUTPUTS}
+
+        assert not outputs() and not list(node.timers), "unconfigured: nothing made yet"
+        for _ in range(2):  # a second configure makes them afresh
+            assert node.trigger_configure() == ok
+            pubs, timer = outputs(), node.live.timer
+            assert set(pubs) == OUTPUTS and all(isinstance(p, LifecyclePublisher) for p in pubs.values())
+            assert not any(p.is_activated for p in pubs.values()) and list(node.timers) == [timer]
+            assert timer.is_canceled(), "inactive: no discovery"
+            assert node.trigger_activate() == ok
+            assert all(p.is_activated for p in pubs.values()) and not timer.is_canceled()
+            assert node.trigger_deactivate() == ok
+            assert not any(p.is_activated for p in pubs.values()) and timer.is_canceled()
+            assert node.trigger_cleanup() == ok
+            assert node.live is None and not outputs() and not list(node.timers), "cleanup releases them"
+        assert node.trigger_configure() == ok and outputs()
+        assert node.trigger_shutdown() == ok
+        assert node.live is None and not outputs() and not list(node.timers), "shutdown releases them"
+    finally:
+        node.destroy_node()

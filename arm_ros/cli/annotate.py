@@ -12,6 +12,8 @@ from arm_ros.cli.common import (
     naming,
     setup_inference,
 )
+from arm_ros.core import awbc, progress
+from arm_ros.pipeline.weights import WeightOptions
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,15 +29,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
     an.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
-    an.add_argument("--progress-mode", choices=("expected", "argmax"), default="expected")
+    an.add_argument("--progress-mode", choices=progress.MODES, default="expected")
     an.add_argument("--fragment", action="store_true",
                     help="bags are DAgger fragments that start mid-task, at their .fragment.json's progress_before")
-    an.add_argument("--horizon", type=int, default=32,
-                    help="action horizon in frames; for rabc, the policy's chunk_size in LeRobot (default: 32)")
-    an.add_argument("--rule", choices=("awbc", "clamp", "rabc"), default="awbc",
+    an.add_argument("--horizon", type=int, default=WeightOptions.horizon,
+                    help="action horizon in frames; for rabc, the policy's chunk_size in LeRobot "
+                         f"(default: {WeightOptions.horizon})")
+    an.add_argument("--rule", choices=awbc.RULES, default=WeightOptions.rule,
                     help="weights: the paper's length-adaptive AW-BC, its statistical clamp alone, or LeRobot's "
-                         "RA-BC exactly (default: awbc)")
-    an.add_argument("--kappa", type=float, default=0.01, help="RA-BC's kappa (LeRobot's rabc_kappa; default: 0.01)")
+                         f"RA-BC exactly (default: {WeightOptions.rule})")
+    an.add_argument("--kappa", type=float, default=WeightOptions.kappa,
+                    help=f"RA-BC's kappa (LeRobot's rabc_kappa; default: {WeightOptions.kappa:g})")
     an.add_argument("--fps", type=float, default=None,
                     help="resample frames at this rate, as the LeRobot dataset has them (frame_index = "
                          "round((t - t0) * fps)); default: one frame per message of the first state topic")
@@ -67,11 +71,14 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
+    from arm_ros.pipeline.scorer import ScorerSettings
+    from arm_ros.pipeline.weights import WeightOptions
 
     engine, preset, sampling = setup_inference(args)
-    opts = AnnotateOptions(mode=args.mode, progress_mode=args.progress_mode, horizon=args.horizon, rule=args.rule,
-                           kappa=args.kappa, fps=args.fps, stats_from=args.stats_from,
-                           dataset_episodes=args.dataset_episodes, fragment=args.fragment,
+    weights = WeightOptions(horizon=args.horizon, rule=args.rule, kappa=args.kappa, fps=args.fps,
+                            stats_from=args.stats_from, dataset_episodes=args.dataset_episodes)
+    opts = AnnotateOptions(mode=args.mode, scoring=ScorerSettings(args.progress_mode), weights=weights,
+                           fragment=args.fragment,
                            emit_labels=args.label_confidence if args.emit_labels else None,
                            plots=not args.no_plots, mcap=not args.no_mcap)
     annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,

@@ -10,6 +10,7 @@ discovery.
   latency allowance the tick is `early`: its frames can be encoded before it is due.
 - `ClockWatch`: a step of the ROS clock back by more than a threshold (sim time restarting, a bag
   played again), or forward by more than the threshold beyond the wall time that passed.
+- `EarlyEncoding`: a tick's frames encoded before the tick is due, and whether the tick may use them.
 - `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
 - `choose_transport`: TOPIC (raw Image) if it is published, else TOPIC/compressed.
 - `trim_heap`: hands the heap's free pages back to the OS after each tick.
@@ -22,6 +23,8 @@ import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from arm_ros.core.sampling import Record
 from arm_ros.core.time import NS
@@ -128,6 +131,23 @@ class TickSchedule:
             return most_ns
         at = self.anchor_ns + self.next_index * self.period_ns + (self.latency_ns // 2 if early else self.latency_ns)
         return min(most_ns, max(0, at - now_ns))
+
+
+@dataclass(frozen=True)
+class EarlyEncoding:
+    """The next tick's frames as they stood halfway through its latency allowance, and their feature
+    (both None when the tick could not be built yet: a stream was stale or missing)."""
+
+    index: int  # the tick's index in the episode
+    t_ns: int
+    images: np.ndarray | None  # (1, cameras, H, W, 3), as the encoder took them
+    feature: np.ndarray | None  # (feature_dim,)
+
+    def reusable(self, index: int, t_ns: int, images: np.ndarray) -> bool:
+        """Whether tick (index, t_ns), whose frames are now `images`, may use this feature: only if it was
+        encoded from the very same frames, so the output is what encoding at the tick gives."""
+        return self.feature is not None and (self.index, self.t_ns) == (index, t_ns) \
+            and np.array_equal(self.images, images)
 
 
 @dataclass

@@ -1,11 +1,13 @@
 """reward_lifecycle_node: reward_node as a managed (lifecycle) node, for systems brought up with
 lifecycle_msgs transitions (a launch file's LifecycleNode, nav2's lifecycle manager, `ros2 lifecycle`).
 
-The parameters are reward_node's, declared at construction. configure reads them and loads the
-model (a checkpoint that does not load fails the transition with one error line); activate
-subscribes and starts ticking, a fresh episode each time; deactivate stops ticking and
-unsubscribes; cleanup releases the model and the publishers, so a new configure rereads the
-parameters. The node's name and topics are reward_node's.
+The parameters are reward_node's, declared at construction. configure reads them, loads the
+model (a checkpoint that does not load fails the transition with one error line) and makes the
+publishers, lifecycle publishers (`create_lifecycle_publisher`, nodes/outputs.py), and the
+discovery timer; activate enables the publishers, subscribes and starts the timer and the ticks, a
+fresh episode each time; deactivate stops them and disables the publishers; cleanup and shutdown
+release the model, the publishers and the timer, so a new configure rereads the parameters. The
+node's name and topics are reward_node's.
 
     reward_lifecycle_node --ros-args -p preset:=trossen_aloha
     ros2 lifecycle set /reward_node configure && ros2 lifecycle set /reward_node activate
@@ -21,6 +23,8 @@ from arm_ros.nodes.spin import spin_node
 
 
 class RewardLifecycleNode(LifecycleNode):
+    """reward_node under lifecycle management: LiveReward lives from configure to cleanup."""
+
     def __init__(self) -> None:
         super().__init__("reward_node")
         declare(self, PARAMS)
@@ -35,8 +39,9 @@ class RewardLifecycleNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        enabled = super().on_activate(state)  # the publishers first: the first tick must not be dropped
         self.live.activate()
-        return super().on_activate(state)
+        return enabled
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.live.deactivate()

@@ -6,7 +6,7 @@ Intake and ticks are apart, so a busy CPU cannot make a frame that arrived in ti
   onto the ROS clock, and buffers it; nothing else heavy runs there.
 - ticks (a worker thread): at tick t (the checkpoint's rate unless `rate_hz` says otherwise,
   evaluated at t + latency) the shared TickSampler picks the causal step from the buffers, the
-  Engine encodes it and the CausalSession reuses the window's past steps. A worker that falls
+  Engine encodes it and the CausalScorer reuses the window's past steps. A worker that falls
   behind takes the latest due tick and counts the skipped ones (/diagnostics), never a queue.
   With `early_encode`, the frames are encoded halfway through the latency allowance already, and
   that feature is used at t + latency if the tick's frames are still the same ones.
@@ -32,39 +32,36 @@ from collections.abc import Mapping
 from functools import partial
 
 import numpy as np
-from arm_ros_msgs.msg import ArmReward
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.time import Time
-from sensor_msgs.msg import CompressedImage, Image, JointState
-from std_msgs.msg import Empty, Float32, Int8
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Empty
 from std_srvs.srv import Trigger
 
-from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import CAMERAS, DEFAULT_PRESET, load_preset
-from arm_ros.core.progress import RunningProgress
 from arm_ros.core.resources import resolve_model
 from arm_ros.core.sampling import Record, Sampling, Tick, TickSampler
 from arm_ros.core.time import NS, stamp_ns
+from arm_ros.nodes.diagnostics import tick_statuses
 from arm_ros.nodes.live import (
-    TRANSPORTS,
     ClockWatch,
+    EarlyEncoding,
     StreamBuffers,
     TickSchedule,
     TickStats,
-    choose_transport,
     image_topics,
     trim_heap,
 )
+from arm_ros.nodes.outputs import RewardOutputs
 from arm_ros.nodes.params import Param, declare, help_text
 from arm_ros.nodes.spin import spin_node
-from arm_ros.pipeline.engine import Engine
+from arm_ros.nodes.transport import CameraTransports, check_transport
+from arm_ros.pipeline.engine import Engine, load_engine
+from arm_ros.pipeline.scorer import CausalScorer, ScorerSettings
 
 CHECK_PERIOD_S = 0.01  # the worker looks at the clock at least this often (clock jumps, the first anchor)
 DISCOVERY_PERIOD_S = 1.0  # how often undecided camera transports are looked up in the ROS graph
 WAIT_LOG_S = 5.0  # while a stream has no message yet, say so this often
-MSG_TYPES = {"raw": Image, "compressed": CompressedImage}
 
 PARAMS = [
     Param("model_path", "", "checkpoint directory; empty = the bundled model"),
@@ -89,15 +86,19 @@ PARAMS = [
     Param("state_queue_depth", 50, "subscription queue per joint-state topic, in messages", 1, 10000),
     Param("early_encode", True, "encode a tick's frames halfway through the latency allowance and use them when "
           "no later frame arrives before the tick is due (lower latency; the same output)"),
+    Param("progress_mode", ScorerSettings.progress_mode, "expected | argmax: progress accumulates expected "
+          "increments or argmax classes (arm annotate --progress-mode)"),
+    Param("completion_threshold", ScorerSettings.completion_threshold, "completion probability that counts as "
+          "complete: held for the checkpoint's anchor_hold ticks, it snaps progress to 1", 0.0, 1.0),
 ]
 
 
 def make_engine(p: Mapping[str, object], log) -> Engine:  # noqa: ANN001 - an rclpy logger
     """The node's engine; the three images of a tick go through the encoder as one batch (Engine.encode)."""
     threads = p["threads"] or max(1, len(os.sched_getaffinity(0)) - 1)
-    engine = Engine(resolve_model(p["model_path"]), device=p["device"], threads=threads, precision=p["precision"],
-                    task=p["task"] or None, compile=p["compile"], encoder_backend=p["encoder_backend"])
-    for note in engine.backend_notes:  # what auto picked, what the equivalence gate refused
+    engine = load_engine(resolve_model(p["model_path"]), device=p["device"], threads=threads, precision=p["precision"],
+                         task=p["task"] or None, compile=p["compile"], encoder_backend=p["encoder_backend"])
+    for note in engine.encoder.notes:  # what auto picked, what the equivalence gate refused
         log.info(note)
     return engine
 
@@ -107,14 +108,19 @@ def sensor_qos(depth: int) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+def scorer_settings(p: Mapping[str, object]) -> ScorerSettings:
+    """The scorer's settings from the node's parameters of the same names (`arm annotate --mode causal`
+    builds its scorer from the same dataclass)."""
+    return ScorerSettings(progress_mode=p["progress_mode"], completion_threshold=p["completion_threshold"])
+
+
 class LiveReward:
     """What reward_node does, attached to a plain or a lifecycle node. Constructing it is the configure
-    step (model, preset, publishers, ~/reset); `activate` subscribes and starts the tick worker,
-    `deactivate` stops both, `destroy` releases the rest."""
+    step (model, preset, scorer, publishers, the discovery timer, ~/reset); `activate` subscribes and
+    starts the timer and the tick worker, `deactivate` stops them, `destroy` releases the rest."""
 
     def __init__(self, node: Node, p: Mapping[str, object]) -> None:
-        if p["transport"] not in ("", *TRANSPORTS):
-            raise ArmError(f"transport must be raw, compressed or empty (discover), got {p['transport']!r}")
+        check_transport(p["transport"])
         self.node, self.log, self.p = node, node.get_logger(), dict(p)
         self.engine = make_engine(p, self.log)
         self.preset = load_preset(p["preset"])
@@ -122,26 +128,23 @@ class LiveReward:
         self.sampling = Sampling(rate_hz=p["rate_hz"] or cfg.rate_hz, max_age_s=p["max_age"],
                                  stamp_source=p["stamp_source"], latency_s=p["latency"])
         self.keys = list(CAMERAS) + [s.topic for s in self.preset.state]
-        self.transport: dict[str, str | None] = {cam: p["transport"] or None for cam in CAMERAS}  # None: discover
-        self.topics = {cam: self.camera_topic(cam) for cam in CAMERAS} | {s.topic: s.topic for s in self.preset.state}
+        self.cameras = CameraTransports(node, {cam: self.preset.cameras[cam] for cam in CAMERAS}, p["transport"],
+                                        self.camera_decided)
+        self.topics = {cam: self.cameras.topic(cam) for cam in CAMERAS} | {s.topic: s.topic for s in self.preset.state}
         self.buffers = StreamBuffers(self.keys, self.sampling.stamp_source, self.sampling.max_age_ns)
         self.schedule = TickSchedule(self.sampling.period_ns, self.sampling.latency_ns)
         self.watch, self.clock_lock = ClockWatch(self.sampling.max_age_ns), threading.Lock()
         self.sampler = TickSampler(self.preset, self.topics, self.sampling, image_size=tuple(cfg.image_size),
                                    source=node.get_name(), warn=lambda k, t: None)
-        self.session = self.engine.session()
-        self.progress = RunningProgress(cfg.ref_progress_steps, cfg.regress_fraction, hold=cfg.anchor_hold)
-        self.early: tuple[int, int, np.ndarray | None, np.ndarray | None] | None = None  # index, t, images, feature
+        self.scorer = CausalScorer(self.engine, scorer_settings(p))
+        self.early: EarlyEncoding | None = None
         self.stats, self.problems = TickStats(), {}  # problems: stream -> problem logged once until it clears
         self.resets: queue.SimpleQueue[bool] = queue.SimpleQueue()  # for the worker: True = also the schedule
-        self.pubs = {"reward": node.create_publisher(ArmReward, "~/reward", 10),
-                     "advantage": node.create_publisher(Int8, "~/advantage", 10),
-                     "completion": node.create_publisher(Float32, "~/completion", 10),
-                     "progress": node.create_publisher(Float32, "~/progress", 10),
-                     "diag": node.create_publisher(DiagnosticArray, "/diagnostics", 10)}
+        self.outputs = RewardOutputs(node)
         self.service = node.create_service(Trigger, "~/reset", self.on_reset)
-        self.subs: dict[tuple[str, str | None], object] = {}  # (stream, transport) -> subscription
-        self.timer, self.worker, self.stop = None, None, threading.Event()
+        self.timer = node.create_timer(DISCOVERY_PERIOD_S, self.discover, autostart=False)  # runs while active
+        self.subs: dict[str, object] = {}  # joint states and the episode-start topic; cameras: self.cameras
+        self.worker, self.stop = None, threading.Event()
         self.waiting_logged = 0.0
         if p["compile"]:  # compile before the first tick, not during it
             w, h = cfg.image_size
@@ -149,27 +152,23 @@ class LiveReward:
         self.log.info(f"model {self.engine.model_id}, preset {self.preset.name}, {NS / self.sampling.period_ns:g} Hz, "
                       f"cameras {[self.topics[c] for c in CAMERAS]}")
 
-    def camera_topic(self, cam: str) -> str:
-        base, transport = self.preset.cameras[cam], self.transport[cam]
-        return base + TRANSPORTS[transport][0] if transport else f"{base}[/compressed]"
+    def camera_decided(self, cam: str) -> None:
+        """A discovered camera's transport is settled: logs, /diagnostics and the sampler follow its topic."""
+        self.topics[cam] = self.sampler.topics[cam] = self.cameras.topic(cam)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def activate(self) -> None:
         """Subscribe (a fresh episode) and start ticking."""
         self.buffers.clear()
         self.resets.put(True)
-        for cam in CAMERAS:
-            for transport in [self.transport[cam]] if self.transport[cam] else list(TRANSPORTS):
-                self.subs[cam, transport] = self.node.create_subscription(
-                    MSG_TYPES[transport], self.preset.cameras[cam] + TRANSPORTS[transport][0],
-                    partial(self.on_message, cam, transport), sensor_qos(self.p["camera_queue_depth"]))
+        self.cameras.subscribe(self.on_message, sensor_qos(self.p["camera_queue_depth"]))
         for src in self.preset.state:
-            self.subs[src.topic, None] = self.node.create_subscription(JointState, src.topic, partial(
+            self.subs[src.topic] = self.node.create_subscription(JointState, src.topic, partial(
                 self.on_message, src.topic, None), sensor_qos(self.p["state_queue_depth"]))
         if self.p["episode_start_topic"]:
-            self.subs["episode_start", None] = self.node.create_subscription(
+            self.subs["episode_start"] = self.node.create_subscription(
                 Empty, self.p["episode_start_topic"], lambda _: self.reset("episode start"), 10)
-        self.timer = self.node.create_timer(DISCOVERY_PERIOD_S, self.discover)
+        self.timer.reset()
         self.waiting_logged = time.monotonic()
         self.stop.clear()
         self.worker = threading.Thread(target=self.work, name="reward_ticks", daemon=True)
@@ -182,15 +181,16 @@ class LiveReward:
         self.stop.set()
         self.worker.join()
         self.worker = None
-        self.node.destroy_timer(self.timer)
+        self.timer.cancel()
+        self.cameras.unsubscribe()
         for sub in self.subs.values():
             self.node.destroy_subscription(sub)
         self.subs.clear()
 
     def destroy(self) -> None:
         self.deactivate()
-        for pub in self.pubs.values():
-            self.node.destroy_publisher(pub)
+        self.outputs.destroy()
+        self.node.destroy_timer(self.timer)
         self.node.destroy_service(self.service)
 
     # -- intake (executor thread) ---------------------------------------------------------------
@@ -211,41 +211,15 @@ class LiveReward:
 
     def on_message(self, key: str, transport: str | None, msg: object, info: Mapping[str, int]) -> None:
         now = self.clock_now()
-        if transport is not None and transport != self.transport[key] and not self.adopt(key, transport):
+        if transport is not None and not self.cameras.accepts(key, transport):
             return
         received = info.get("received_timestamp") or 0  # rmw receive time (system clock), 0 if unknown
         dwell = max(0, time.time_ns() - received) if received else 0  # how long it waited for this callback
         self.buffers.add(key, Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell, msg=msg), now)
 
-    def adopt(self, cam: str, transport: str) -> bool:
-        """A first message on `transport` for a camera still being discovered: keep that transport unless
-        the raw topic is published too (raw wins). True if the message is on the transport kept."""
-        if self.transport[cam] is None:
-            self.decide(cam, choose_transport(self.preset.cameras[cam], self.published([cam])) or transport)
-        return self.transport[cam] == transport
-
-    def published(self, cams: list[str]) -> dict[str, list[str]]:
-        """TOPIC and TOPIC/compressed of these cameras -> the message types of their publishers (the graph
-        also lists topics that only have subscribers, this node's own included)."""
-        topics = [self.preset.cameras[cam] + suffix for cam in cams for suffix, _ in TRANSPORTS.values()]
-        return {t: [info.topic_type for info in self.node.get_publishers_info_by_topic(t)] for t in topics}
-
-    def decide(self, cam: str, transport: str) -> None:
-        self.transport[cam] = transport
-        self.topics[cam] = self.sampler.topics[cam] = self.camera_topic(cam)
-        other = next(t for t in TRANSPORTS if t != transport)
-        if (cam, other) in self.subs:
-            self.node.destroy_subscription(self.subs.pop((cam, other)))
-        self.log.info(f"camera {cam}: {self.topics[cam]} ({MSG_TYPES[transport].__name__}), the transport published")
-
     def discover(self) -> None:
         """Timer: settle cameras whose transport now shows in the graph; say what is still missing."""
-        undecided = [cam for cam in CAMERAS if self.transport[cam] is None]
-        published = self.published(undecided)
-        for cam in undecided:
-            chosen = choose_transport(self.preset.cameras[cam], published)
-            if chosen:
-                self.decide(cam, chosen)
+        self.cameras.settle()
         missing = self.buffers.missing()
         if missing and time.monotonic() - self.waiting_logged >= WAIT_LOG_S:
             self.waiting_logged = time.monotonic()
@@ -270,8 +244,7 @@ class LiveReward:
             if self.resets.get():
                 self.schedule.reset()
                 self.early = None  # its tick index may come again
-            self.session.reset()
-            self.progress.reset()
+            self.scorer.reset()
 
     # -- ticks (worker thread) ------------------------------------------------------------------
     def work(self) -> None:
@@ -300,18 +273,18 @@ class LiveReward:
 
     def early_pending(self) -> bool:
         """Whether the next tick's frames are still to be encoded early."""
-        return bool(self.p["early_encode"]) and (self.early is None or self.early[0] != self.schedule.next_index)
+        return bool(self.p["early_encode"]) and (self.early is None or self.early.index != self.schedule.next_index)
 
     def encode_early(self, now: int) -> None:
         """Encode the next tick's frames as they stand halfway through its latency allowance. At the
-        tick, `compute` uses this feature only if the tick's decoded frames are the very same, so the
-        output is what encoding at the tick gives; a frame that arrives later costs one more encode."""
+        tick, `compute` uses this feature only if the tick's decoded frames are the very same
+        (EarlyEncoding.reusable); a frame that arrives later costs one more encode."""
         early = self.schedule.early(now)
         if early is None or not self.early_pending():
             return
         tick = self.sampler.build(*early, self.buffers.snapshot(), lambda key, rec: rec.msg)
         images = self.images(tick) if tick.valid else None
-        self.early = (*early, images, None if images is None else self.engine.encode(images)[0])
+        self.early = EarlyEncoding(*early, images, None if images is None else self.engine.encode(images)[0])
 
     @staticmethod
     def images(tick: Tick) -> np.ndarray:
@@ -330,7 +303,8 @@ class LiveReward:
         else:
             self.skip(tick)
         self.stats.finished(time.monotonic() - started, self.sampling.period_ns / NS)
-        self.publish_diagnostics(t_ns)
+        self.outputs.diagnostics(tick_statuses(self.node.get_name(), {k: self.topics[k] for k in self.keys},
+                                               self.buffers, t_ns, self.sampling.max_age_s, self.stats, self.problems))
         trim_heap()  # after publishing: off the latency path
 
     def skip(self, tick: Tick) -> None:
@@ -342,58 +316,15 @@ class LiveReward:
     def compute(self, tick: Tick) -> None:
         for key in list(self.problems):
             self.log.info(f"{self.topics.get(key, key)} is back ({self.problems.pop(key)} cleared)")
-        images, early = self.images(tick), self.early
-        if early is not None and early[3] is not None and early[:2] == (tick.index, tick.t_ns) \
-                and np.array_equal(early[2], images):
-            feature = early[3]
+        images = self.images(tick)
+        if self.early is not None and self.early.reusable(tick.index, tick.t_ns, images):
+            feature = self.early.feature
             self.stats.early_used += 1
         else:
             feature = self.engine.encode(images)[0]
-        probs, completion = self.session.push(feature, tick.state, tick.newest_stamp_ns, tick.index)
-        progress = self.progress.update(probs, completion)
-        self.publish(tick.newest_stamp_ns, probs, completion, progress)
+        score = self.scorer.push(feature, tick.state, tick.newest_stamp_ns, tick.index)
+        self.outputs.reward(tick.newest_stamp_ns, score, self.engine.model_id)
         self.stats.published((self.node.get_clock().now().nanoseconds - tick.newest_stamp_ns) / NS)
-
-    # -- outputs --------------------------------------------------------------------------------
-    def publish(self, newest_ns: int, probs: np.ndarray | None, completion: float, progress: float) -> None:
-        msg = ArmReward()
-        msg.header.stamp = Time(nanoseconds=newest_ns).to_msg()
-        p = np.array([0.0, 1.0, 0.0], np.float32) if probs is None else probs.astype(np.float32)
-        msg.advantage = int(np.argmax(p)) - 1 if probs is not None else 0
-        msg.advantage_probs = p
-        msg.completion, msg.progress, msg.model_id = float(completion), float(progress), self.engine.model_id
-        msg.window_stamps = [Time(nanoseconds=s).to_msg() for s in self.session.window_stamps_ns]
-        self.pubs["reward"].publish(msg)
-        self.pubs["advantage"].publish(Int8(data=msg.advantage))
-        self.pubs["completion"].publish(Float32(data=msg.completion))
-        self.pubs["progress"].publish(Float32(data=msg.progress))
-
-    def publish_diagnostics(self, t_ns: int) -> None:
-        array = DiagnosticArray()
-        array.header.stamp = self.node.get_clock().now().to_msg()
-        array.status = [self.stream_status(key, t_ns) for key in self.keys]
-        name = self.node.get_name()
-        warn = bool(self.problems) or self.stats.overran
-        ticks = DiagnosticStatus(name=f"{name}: ticks", hardware_id=name, level=DiagnosticStatus.WARN if warn else
-                                 DiagnosticStatus.OK, message=self.stats.message(bool(self.problems)))
-        ticks.values = [KeyValue(key=k, value=v) for k, v in self.stats.values()]
-        array.status.append(ticks)
-        self.pubs["diag"].publish(array)
-
-    def stream_status(self, key: str, t_ns: int) -> DiagnosticStatus:
-        """One stream at tick t: ERROR before its first message, WARN while stale or bad, with rate and age."""
-        topic = self.topics[key]
-        rate, age = self.buffers.stats(key, t_ns)
-        status = DiagnosticStatus(name=f"{self.node.get_name()}: {topic}", hardware_id=topic)
-        if age is None:
-            status.level, status.message = DiagnosticStatus.ERROR, "no messages received"
-        else:
-            stale = age > self.sampling.max_age_s
-            status.level = DiagnosticStatus.WARN if stale or key in self.problems else DiagnosticStatus.OK
-            status.message = "stale" if stale else self.problems.get(key) or "ok"
-            status.values.append(KeyValue(key="age_s", value=f"{age:.3f}"))
-        status.values.append(KeyValue(key="rate_hz", value=f"{rate:.1f}"))
-        return status
 
 
 class RewardNode(Node):

@@ -13,6 +13,10 @@ are written atomically:
     awbc_stats.json        the weight statistics and the episodes they came from
     <episode>.mcap         the ArmReward stream, to view beside the source bag
     <episode>.png, summary.png
+    labels/<episode>.labels.json  pseudo-labels (with emit_labels)
+
+The result type and its ArmReward stream live in `pipeline.annotation`, the weights in `pipeline.weights`;
+`annotate_episodes` is the one function that turns steps and features into annotations.
 """
 from __future__ import annotations
 
@@ -31,28 +35,22 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import write_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import (
-    RunningProgress,
-    anchor_tick,
-    final_state_success,
-    reconstruct_predictions,
-)
+from arm_ros.core.progress import anchor_tick, reconstruct_predictions
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
-from arm_ros.io import BagWriter
 from arm_ros.io.discover import bag_name, find_bags
 from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
-from arm_ros.io.typestore import ARM_REWARD, header, stamp, typestore
+from arm_ros.pipeline.annotation import EpisodeAnnotation, write_reward_mcap
 from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, steps_key
 from arm_ros.pipeline.engine import Engine, window_starts
-from arm_ros.pipeline.weights import FrameSource, write_frame_outputs
+from arm_ros.pipeline.scorer import CausalScorer, ScorerSettings
+from arm_ros.pipeline.weights import FrameSource, WeightOptions, write_frame_outputs
 
 log = logging.getLogger("arm_ros.annotate")
 
 MODES = ("mimo", "causal")
-REWARD_TOPIC = "/arm/reward"
 PROGRESS_SCHEMA = pa.schema([
     ("episode", pa.string()), ("t_ns", pa.int64()), ("advantage", pa.int8()), ("p_regress", pa.float32()),
     ("p_stagnant", pa.float32()), ("p_progress", pa.float32()), ("completion", pa.float32()),
@@ -62,14 +60,8 @@ PROGRESS_SCHEMA = pa.schema([
 @dataclass
 class AnnotateOptions:
     mode: str = "mimo"
-    progress_mode: str = "expected"  # accumulate expected increments or argmax classes
-    completion_threshold: float = 0.5
-    horizon: int = 32  # action horizon H in frames (RA-BC: LeRobot's chunk_size, the policy's)
-    rule: str = "awbc"  # core/awbc.RULES
-    kappa: float = 0.01  # RA-BC's kappa (LeRobot's rabc_kappa)
-    fps: float | None = None  # frames resampled at this rate (a LeRobot dataset's fps); None: one per message
-    stats_from: Path | None = None  # reuse the weight statistics of an earlier annotation (DIR/awbc_stats.json)
-    dataset_episodes: Path | None = None  # a LeRobot meta/episodes table (or CSV) the frame counts must match
+    scoring: ScorerSettings = field(default_factory=ScorerSettings)  # progress mode, completion threshold
+    weights: WeightOptions = field(default_factory=WeightOptions)  # the per-frame weights (pipeline.weights)
     fragment: bool = False  # DAgger fragments: start at the sidecar's progress_before, not at the task's beginning
     emit_labels: float | None = None  # confidence threshold for pseudo-labels, None = do not emit
     plots: bool = True
@@ -77,73 +69,35 @@ class AnnotateOptions:
     batch_bags: int = 8  # bags per MIMO forward batch
 
 
-@dataclass
-class EpisodeAnnotation:
-    """ARM's output for one bag; probabilities belong to the interval that ends at each tick."""
+@dataclass(frozen=True)
+class EncodedEpisode:
+    """One episode ready for the model: its name, its steps, their features (N, D) and the progress it
+    starts from (a fragment's progress_before; 0 for a whole episode)."""
 
-    episode: str
-    tick_ns: np.ndarray
-    valid: np.ndarray
-    probs: np.ndarray  # (N, 3), NaN where no interval ends at the tick
-    completion: np.ndarray  # (N,), NaN where the tick is invalid
-    progress: np.ndarray  # (N,)
-    window_start: np.ndarray  # (N,) index of the first tick of the window that produced each tick
-    newest_ns: np.ndarray  # (N,) newest input stamp of each tick (ArmReward header stamp)
-    frame_ns: np.ndarray  # control frame stamps
-    warnings: list[str] = field(default_factory=list)
-    completion_threshold: float = 0.5  # AnnotateOptions.completion_threshold the annotation was made with
-
-    @property
-    def advantage(self) -> np.ndarray:
-        adv = np.zeros(len(self.tick_ns), np.int8)
-        ok = ~np.isnan(self.probs).any(1)
-        adv[ok] = self.probs[ok].argmax(1) - 1
-        return adv
-
-    @property
-    def success(self) -> bool:
-        """The final state is complete (core.progress.final_state_success)."""
-        return final_state_success(self.completion, self.completion_threshold)
-
-    def save(self, path: Path) -> None:
-        from arm_ros.core.atomic import atomic_path
-
-        with atomic_path(path) as tmp, tmp.open("wb") as f:
-            np.savez(f, episode=self.episode, tick_ns=self.tick_ns, valid=self.valid, probs=self.probs,
-                     completion=self.completion, progress=self.progress, window_start=self.window_start,
-                     newest_ns=self.newest_ns, frame_ns=self.frame_ns, warnings=np.array(self.warnings, dtype=str),
-                     completion_threshold=self.completion_threshold)
-
-    @classmethod
-    def load(cls, path: Path) -> EpisodeAnnotation:
-        with np.load(path, allow_pickle=False) as z:
-            return cls(str(z["episode"]), z["tick_ns"], z["valid"], z["probs"], z["completion"], z["progress"],
-                       z["window_start"], z["newest_ns"], z["frame_ns"], list(z["warnings"]),
-                       float(z["completion_threshold"]) if "completion_threshold" in z else 0.5)
+    name: str
+    steps: EpisodeSteps
+    features: np.ndarray
+    start: float = 0.0
 
 
 def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, opts: AnnotateOptions,
                        start: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The live node's computation over a recorded episode: one window per valid tick, restarted after
-    a gap as the node does (CausalSession's gap rule)."""
+    """The live node's computation over a recorded episode, through the node's own scorer (CausalScorer,
+    built with the same settings): one window per valid tick, restarted after a gap."""
     n = len(steps)
     probs = np.full((n, 3), np.nan, np.float32)
     completion = np.full(n, np.nan, np.float32)
     progress = np.zeros(n, np.float32)
     window_start = np.arange(n, dtype=np.int64)
-    session = engine.session()
-    running = RunningProgress(engine.cfg.ref_progress_steps, engine.cfg.regress_fraction, opts.progress_mode,
-                              opts.completion_threshold, engine.cfg.anchor_hold)
-    running.value = start  # a fragment starts where the policy left the task (progress_before)
+    scorer = CausalScorer(engine, opts.scoring)
+    scorer.reset(start)  # a fragment starts where the policy left the task (progress_before)
     for t in range(n):
         if steps.valid[t]:
-            p, c = session.push(feats[t], steps.state[t], int(steps.newest_ns[t]), t)
-            if p is not None:
-                probs[t] = p
-            completion[t] = c
-            running.update(p, c)
-            window_start[t] = session.window_start
-        progress[t] = running.value
+            score = scorer.push(feats[t], steps.state[t], int(steps.newest_ns[t]), t)
+            if score.probs is not None:
+                probs[t] = score.probs
+            completion[t], window_start[t] = score.completion, score.window_start
+        progress[t] = scorer.progress  # an invalid tick keeps the progress of the last valid one
     return probs, completion, progress, window_start
 
 
@@ -157,10 +111,25 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
         probs = np.full((n, 3), np.nan, np.float32)
         probs[1:] = interval
         progress = reconstruct_predictions(interval, comp, engine.cfg.ref_progress_steps, engine.cfg.regress_fraction,
-                                           opts.progress_mode, opts.completion_threshold, engine.cfg.anchor_hold,
-                                           opts.fragment, start)
+                                           opts.scoring.progress_mode, opts.scoring.completion_threshold,
+                                           engine.cfg.anchor_hold, opts.fragment, start)
         out.append((probs, comp, progress, window_starts(steps.valid, engine.cfg.window)))
     return out
+
+
+def annotate_episodes(engine: Engine, episodes: Sequence[EncodedEpisode], opts: AnnotateOptions
+                      ) -> list[EpisodeAnnotation]:
+    """Steps + features -> ARM's annotation, in `opts.mode`: MIMO windows of every episode in one
+    batched forward pass, or the live node's causal window one episode at a time. The one place an
+    annotation is made, so annotate's local loop and Ray's workers (`annotate_jobs`), the labeller's
+    suggestions and `arm eval` cannot drift apart."""
+    if opts.mode == "mimo":
+        results = mimo_predictions(engine, [(e.features, e.steps) for e in episodes], opts,
+                                   [e.start for e in episodes])
+    else:
+        results = [causal_predictions(engine, e.features, e.steps, opts, e.start) for e in episodes]
+    return [EpisodeAnnotation.of_steps(e.name, e.steps, *r, opts.scoring.completion_threshold)
+            for e, r in zip(episodes, results)]
 
 
 # bumped whenever the same bag, model and options would annotate differently (the resume key below)
@@ -172,10 +141,10 @@ def _part_key(bag: Path, engine: Engine, preset: Preset, opts: AnnotateOptions, 
     """The key of a finished bag's part file: an earlier run's part is reused only if everything that
     decides its annotation is the same. The steps key covers the bag's files, the preset, the image
     size, the sampling and the reader's version; model_id the weights, config and CLIP's weights;
-    encoder_id the precision and the encoder it ran."""
+    encoder.id the precision and the encoder it ran."""
     blob = json.dumps([steps_key(bag, preset, tuple(engine.cfg.image_size), sampling), PART_VERSION,
-                       engine.model_id, engine.encoder_id, opts.mode, opts.progress_mode, opts.completion_threshold,
-                       opts.fragment, start], sort_keys=True)
+                       engine.model_id, engine.encoder.id, opts.mode, opts.scoring.progress_mode,
+                       opts.scoring.completion_threshold, opts.fragment, start], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -202,23 +171,18 @@ def annotate_jobs(jobs: Sequence[BagJob], engine: Engine, preset: Preset, opts: 
     ArmError: corrupt, unmapped, no valid tick) yields its error message instead."""
     size = opts.batch_bags if opts.mode == "mimo" else 1
     for k in range(0, len(jobs), size):
-        group = []
+        group: list[tuple[BagJob, EncodedEpisode]] = []
         for job in jobs[k:k + size]:
             try:
-                steps, feats = read_encoded(job.bag, preset, engine, sampling, cache_dir=cache_dir)
+                steps, feats = read_encoded(job.bag, preset, engine.encoder, sampling, cache_dir=cache_dir)
                 if not steps.valid.any():
                     raise ArmError(f"{job.bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-                group.append((job, steps, feats))
+                group.append((job, EncodedEpisode(job.name, steps, feats, job.start)))
             except ArmError as exc:
                 yield job, str(exc)
-        if opts.mode == "mimo":
-            results = mimo_predictions(engine, [(feats, steps) for _, steps, feats in group], opts,
-                                       [job.start for job, _, _ in group])
-        else:
-            results = [causal_predictions(engine, feats, steps, opts, job.start) for job, steps, feats in group]
-        for (job, steps, _), (probs, comp, progress, wstart) in zip(group, results):
-            yield job, EpisodeAnnotation(job.name, steps.tick_ns, steps.valid, probs, comp, progress, wstart,
-                                         steps.newest_ns, steps.frame_ns, steps.warnings, opts.completion_threshold)
+        annotations = annotate_episodes(engine, [episode for _, episode in group], opts)
+        for (job, _), annotation in zip(group, annotations):
+            yield job, annotation
 
 
 def _resume(bags: list[Path], names: list[str], parts: Path, engine: Engine, preset: Preset,
@@ -301,9 +265,23 @@ def _logging_above(bar: tqdm, results: Iterable) -> Iterator:
 
 def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engine, opts: AnnotateOptions,
                   sources: dict[str, FrameSource] | None = None) -> None:
-    """Every output of the annotated set; the per-frame tables come first, since their checks
-    (--dataset-episodes, --stats-from) refuse a mismatch before anything is written."""
-    weights = write_frame_outputs(annotations, out, opts, engine.model_path, engine.model_id, sources or {})
+    """Every output of the annotated set, one function per kind; the tables come first, since the
+    per-frame checks (--dataset-episodes, --stats-from) refuse a mismatch before anything is written."""
+    weights = write_tables(annotations, out, opts.weights, engine.model_path, engine.model_id, sources or {})
+    if opts.mcap:
+        for a in annotations:
+            write_reward_mcap(out / f"{a.episode}.mcap", a, engine.model_id)
+    if opts.plots:
+        write_plots(annotations, out, weights)
+    if opts.emit_labels is not None:
+        write_pseudo_labels(annotations, out / "labels", opts.emit_labels, engine.cfg.anchor_hold)
+
+
+def write_tables(annotations: list[EpisodeAnnotation], out: Path, opts: WeightOptions, model_path: str,
+                 model_id: str, sources: dict[str, FrameSource]) -> np.ndarray:
+    """The per-frame tables (pipeline.weights) and progress.parquet, one row per 1 Hz tick; returns
+    every frame's weight, in dataset order, for the summary plot."""
+    weights = write_frame_outputs(annotations, out, opts, model_path, model_id, sources)
     ticks = {k: [] for k in PROGRESS_SCHEMA.names}
     for a in annotations:
         n = len(a.tick_ns)
@@ -315,39 +293,22 @@ def write_outputs(annotations: list[EpisodeAnnotation], out: Path, engine: Engin
         ticks["completion"] += a.completion.tolist()
         ticks["progress"] += a.progress.tolist()
     write_table(out / "progress.parquet", ticks, PROGRESS_SCHEMA)
+    return weights
 
+
+def write_plots(annotations: list[EpisodeAnnotation], out: Path, weights: np.ndarray) -> None:
+    """<episode>.png per episode (progress, completion, advantage) and summary.png over the set."""
     for a in annotations:
-        if opts.mcap:
-            write_reward_mcap(out / f"{a.episode}.mcap", a, engine.model_id)
-        if opts.plots:
-            t_s = (a.tick_ns - a.tick_ns[0]) / NS
-            episode_plot(out / f"{a.episode}.png", a.episode, t_s, a.progress, np.nan_to_num(a.completion),
-                         a.advantage, a.valid)
-        if opts.emit_labels is not None:
-            emit_pseudo_labels(out / "labels" / f"{a.episode}.labels.json", a, opts.emit_labels,
-                               engine.cfg.anchor_hold)
-    if opts.plots:
-        summary_plot(out / "summary.png", [(a.episode, a.progress, a.success) for a in annotations], weights)
+        t_s = (a.tick_ns - a.tick_ns[0]) / NS
+        episode_plot(out / f"{a.episode}.png", a.episode, t_s, a.progress, np.nan_to_num(a.completion),
+                     a.advantage, a.valid)
+    summary_plot(out / "summary.png", [(a.episode, a.progress, a.success) for a in annotations], weights)
 
 
-def reward_messages(a: EpisodeAnnotation, model_id: str):
-    """(log time, ArmReward) per valid tick; log time = tick time, header stamp = newest input."""
-    reward_cls = typestore().types[ARM_REWARD]
-    adv = a.advantage
-    for t in np.flatnonzero(a.valid):
-        probs = a.probs[t] if not np.isnan(a.probs[t]).any() else np.array([0, 1, 0], np.float32)
-        window = [stamp(int(a.newest_ns[i])) for i in range(int(a.window_start[t]), t + 1) if a.valid[i]]
-        yield int(a.tick_ns[t]), reward_cls(
-            header=header(int(a.newest_ns[t])), advantage=int(adv[t]), advantage_probs=probs.astype(np.float32),
-            completion=float(a.completion[t]), progress=float(a.progress[t]), window_stamps=window,
-            model_id=model_id)
-
-
-def write_reward_mcap(path: Path, a: EpisodeAnnotation, model_id: str) -> None:
-    with BagWriter(path, "mcap", standalone=True) as writer:
-        writer.add_topic(REWARD_TOPIC, ARM_REWARD)
-        for t_ns, msg in reward_messages(a, model_id):
-            writer.write(REWARD_TOPIC, t_ns, msg)
+def write_pseudo_labels(annotations: list[EpisodeAnnotation], folder: Path, confidence: float, hold: int) -> None:
+    """<episode>.labels.json per episode in `folder`, for retraining (`arm train --labels folder`)."""
+    for a in annotations:
+        emit_pseudo_labels(folder / f"{a.episode}.labels.json", a, confidence, hold)
 
 
 def emit_pseudo_labels(path: Path, a: EpisodeAnnotation, confidence: float, hold: int) -> Path:

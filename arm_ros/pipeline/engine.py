@@ -4,8 +4,8 @@ Step features are computed once per tick (`encode`); the aggregator then runs ei
 - MIMO (offline, paper Sec. 3.3): windows of `window` ticks overlapping by one tick, so every
   interval is predicted exactly once, batched across episodes in one forward pass; a short tail
   window is padded by repeating its last frame and the padded predictions are dropped; or
-- causal (`CausalSession`, the live node's path): at each tick the window of the last <= `window`
-  valid steps, keeping the outputs of its newest frame.
+- causal (`pipeline.scorer.CausalScorer`, the live node's path): at each tick the window of the
+  last <= `window` valid steps, keeping the outputs of its newest frame.
 
 One gap rule for both: a gap (invalid or skipped ticks) ends a window. The first valid tick after
 it starts a new window and no interval spans the gap, so the two paths agree exactly on the
@@ -13,168 +13,55 @@ first window after a gap, and ArmReward's `window_stamps` list only the window's
 """
 from __future__ import annotations
 
-import hashlib
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import ArmError
-from arm_ros.model.checkpoint import ARM_KIND, frozen_encoder_digest, load_checkpoint, model_id
+from arm_ros.model.checkpoint import ARM_KIND, load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
-from arm_ros.model.openvino import TowerRun
-from arm_ros.pipeline.backends import Calibration, OpenVinoEncoder, load_openvino, resolve_precision
-
-ENCODE_BATCH = 64
-
-
-class StepEncoding:
-    """Features of consecutive chunks of steps: `add` hands one over, `features` gathers them all in order.
-
-    Torch encodes a chunk as it is added. OpenVINO's tower queues it on its streams and `add` returns,
-    so a caller that reads the next chunk meanwhile (pipeline.cache.read_encoded) overlaps the two,
-    and the streams never wait for each other between chunks.
-    """
-
-    def __init__(self, engine: Engine) -> None:
-        self.engine = engine
-        self.run = TowerRun(engine.ov_encoder.tower) if engine.ov_encoder else None
-        self.parts: list[np.ndarray] = []  # torch's features, chunk by chunk
-
-    def add(self, images: np.ndarray) -> None:
-        for k in range(0, len(images), ENCODE_BATCH):
-            chunk = np.ascontiguousarray(images[k:k + ENCODE_BATCH])
-            if self.run:
-                self.run.add(chunk)
-            else:
-                self.parts.append(self.engine._encode_torch(chunk))
-
-    def features(self) -> np.ndarray:
-        """float32 (steps, feature_dim), once every chunk is encoded."""
-        if self.run and self.run.steps:
-            return self.run.result()
-        return np.concatenate(self.parts) if self.parts else np.zeros((0, self.engine.model.encoder.feature_dim),
-                                                                      np.float32)
+from arm_ros.pipeline.backends import AMP, Calibration, model_device, select_encoder
+from arm_ros.pipeline.encoding import StepEncoder, StepEncoding, encode
 
 
 class Engine:
-    checkpoint_kind = ARM_KIND  # the kind of checkpoint this engine runs (checkpoint.check_kind)
-    ov_encoder: OpenVinoEncoder | None = None  # the openvino backend, once its tower passed the gate
-    amp: torch.dtype | None = None  # torch's reduced precision (bf16, fp16); None: fp32
+    """One model on one encoder: step features (`encode`, `encoding`) and the aggregator's forward
+    passes (`forward`, `mimo`). Loading a checkpoint and choosing the encoder happen before, in
+    `load_engine` and `backends.select_encoder`; the feature cache is `pipeline.cache`'s.
 
-    def __init__(self, model_path: str | Path, *, device: str = "cpu", threads: int | None = None,
-                 precision: str = "fp32", clip_path: str | None = None, expect: dict | None = None,
-                 compile: bool = False, task: str | None = None, encoder_backend: str = "torch",
-                 calibration: Calibration | None = None) -> None:
-        """`precision`: fp32, bf16, fp16 (CUDA), int8 (openvino) or auto; `encoder_backend`: torch or
-        openvino (a CLIP encoder's tower; int8 is calibrated on `calibration`'s frames when no
-        calibrated graph is cached). See pipeline.backends for auto, the gate and the fallbacks."""
-        self.device = torch.device(device)
-        precision, note = resolve_precision(precision, encoder_backend, self.device.type)
-        if compile and encoder_backend != "torch":
-            raise ArmError("compile is for the torch backend (OpenVINO compiles its graph itself)")
-        if threads:
-            torch.set_num_threads(threads)
-        self.model: ArmModel = load_checkpoint(model_path, expect=expect, clip_path=clip_path,
-                                               kind=self.checkpoint_kind).to(self.device)
-        self.cfg = self.model.cfg
-        self.model_path = str(model_path)  # recorded in outputs (sarm_progress.parquet's reward_model_path)
-        self.model_id = model_id(model_path, self.model)  # covers CLIP's weights too (not in the checkpoint)
-        if task and task not in self.cfg.tasks:
-            raise ArmError(f"{model_path}: task {task!r} is not one of the checkpoint's tasks {list(self.cfg.tasks)}")
-        self.task_index = self.cfg.tasks.index(task) if task else 0
-        self.backend_notes = [note] if note else []  # what auto picked, what the gate refused
-        if encoder_backend == "openvino":
-            precision = self._load_openvino(model_path, precision, calibration, threads)
-        self.precision = precision
-        self.amp = None if self.ov_encoder else {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
-        self.encoder_id = self._encoder_id(self.ov_encoder.id if self.ov_encoder else precision)
-        self.model_id += self.backend_suffix
-        if self.ov_encoder:
-            self.model.encoder.clip = None  # the torch CLIP is not used again: frees its memory (~600 MB for ViT-B/32)
-        elif self.amp is not None and not self.model.encoder.trainable:
-            self.model.encoder.to(self.amp)  # a frozen encoder runs fastest cast, not autocast
-        # torch.compile specialises on shapes: batches are padded to ENCODE_BATCH so it compiles for
-        # that shape and for single steps only
-        self.compiled = compile
-        if compile:
-            import torch._inductor.config as inductor
+    `weights_id` (checkpoint.model_id: the weights, config and a frozen encoder's own weights) and
+    the encoder's backend, precision and device are kept apart; `model_id` joins them into the
+    string every output records."""
 
-            inductor.freezing = True  # constant weights: lets inductor pre-pack them for oneDNN (inference only)
-        self._encode = torch.compile(self.model.encode_steps, dynamic=False) if compile else self.model.encode_steps
-
-    def _load_openvino(self, model_path: str | Path, precision: str, calibration: Calibration | None,
-                       threads: int | None) -> str:
-        """Run CLIP's tower on OpenVINO at the best precision from `precision` down that passes the
-        equivalence gate; returns the precision in use (fp32 on torch, the reference, if none passed)."""
-        self.ov_encoder, notes = load_openvino(self, model_path, precision, calibration=calibration, threads=threads)
-        self.backend_notes += notes
-        return self.ov_encoder.precision if self.ov_encoder else "fp32"
+    def __init__(self, model: ArmModel, encoder: StepEncoder, *, task_index: int = 0, weights_id: str = "",
+                 model_path: str = "") -> None:
+        self.model, self.encoder, self.cfg = model, encoder, model.cfg
+        self.device = model_device(model)
+        self.task_index = task_index
+        self.weights_id = weights_id  # what driver and Ray workers must agree on
+        self.model_path = model_path  # recorded in outputs (sarm_progress.parquet's reward_model_path)
+        # torch's reduced precision runs the aggregator too; OpenVINO's features meet an fp32 aggregator
+        self.amp = AMP.get(encoder.precision) if encoder.backend == "torch" else None
 
     @property
-    def backend_suffix(self) -> str:
-        """What model_id records about how features were computed; empty for the torch fp32 CPU reference."""
-        backend = "openvino" if self.ov_encoder else "torch"
-        if backend == "torch" and self.precision == "fp32" and self.device.type == "cpu":
-            return ""
-        return f"+{backend}-{self.precision}" + ("" if self.device.type == "cpu" else f"-{self.device.type}")
-
-    def _encoder_id(self, precision: str) -> str:
-        """What step features depend on: the encoder's weights (or CLIP's path) and the precision."""
-        h = hashlib.sha256(precision.encode())
-        if self.model.encoder.trainable:
-            for name, tensor in sorted(self.model.encoder.state_dict().items()):
-                h.update(name.encode())
-                h.update(tensor.detach().cpu().numpy().tobytes())
-        else:  # CLIP's own weights, not its path: swapped weights must not be served stale features
-            h.update(frozen_encoder_digest(self.model).encode())
-        return h.hexdigest()[:12]
-
-    def encode_cached(self, images: np.ndarray, key: str, cache_dir: str | Path | None) -> np.ndarray:
-        """encode(), memoised on disk per (steps key, encoder): re-annotating the same bags with a
-        new head (same encoder) reuses the features."""
-        feats = self.cached_features(key, cache_dir)
-        if feats is None:
-            feats = self.encode(images)
-            self.store_features(feats, key, cache_dir)
-        return feats
-
-    def _features_path(self, key: str, cache_dir: str | Path | None) -> Path | None:
-        return None if cache_dir is None or not key else Path(cache_dir) / "features" / f"{key}-{self.encoder_id}.npy"
-
-    def cached_features(self, key: str, cache_dir: str | Path | None) -> np.ndarray | None:
-        """The features of the steps with cache key `key` from the disk cache, None if not there."""
-        path = self._features_path(key, cache_dir)
-        return np.load(path) if path is not None and path.is_file() else None
-
-    def store_features(self, feats: np.ndarray, key: str, cache_dir: str | Path | None) -> None:
-        path = self._features_path(key, cache_dir)
-        if path is not None:
-            with atomic_path(path) as tmp, tmp.open("wb") as f:
-                np.save(f, feats)
+    def model_id(self) -> str:
+        """What ArmReward.model_id and every output record: the weights' id, plus how features were computed
+        (`+<backend>-<precision>[-<device>]`) unless by the torch fp32 CPU reference."""
+        e = self.encoder
+        if (e.backend, e.precision, e.device.type) == ("torch", "fp32", "cpu"):
+            return self.weights_id
+        return f"{self.weights_id}+{e.backend}-{e.precision}" + ("" if e.device.type == "cpu" else f"-{e.device.type}")
 
     def encode(self, images: np.ndarray) -> np.ndarray:
         """uint8 (N, cameras, H, W, 3) at cfg.image_size -> float32 (N, feature_dim); all cameras of a
         chunk of steps go through the encoder as one batch."""
-        encoding = self.encoding()
-        encoding.add(images)
-        return encoding.features()
+        return encode(self.encoder, images)
 
     def encoding(self) -> StepEncoding:
-        """An encoding of steps handed over chunk by chunk (see StepEncoding)."""
-        return StepEncoding(self)
-
-    @torch.no_grad()
-    def _encode_torch(self, chunk: np.ndarray) -> np.ndarray:
-        n = len(chunk)
-        if self.compiled and 1 < n < ENCODE_BATCH:  # one step (the live node) has a shape of its own
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], ENCODE_BATCH - n, axis=0)])
-        x = torch.from_numpy(chunk).to(self.device)
-        with torch.autocast(self.device.type, dtype=self.amp or torch.bfloat16, enabled=self.amp is not None):
-            return self._encode(x).float().cpu()[:n].numpy()
+        """An encoding of steps handed over chunk by chunk (see encoding.StepEncoding)."""
+        return self.encoder.encoding()
 
     @torch.no_grad()
     def forward(self, feats: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,43 +98,25 @@ class Engine:
                 results[e][1][s + first:s + n] = c[first:n]
         return results
 
-    def session(self) -> CausalSession:
-        return CausalSession(self)
 
-
-class CausalSession:
-    """Sliding causal window for online use; `push` one valid step per tick."""
-
-    def __init__(self, engine: Engine) -> None:
-        self.engine = engine
-        self.steps: deque[tuple[np.ndarray, np.ndarray, int, int]] = deque(maxlen=engine.cfg.window)
-
-    def reset(self) -> None:
-        self.steps.clear()
-
-    def push(self, feature: np.ndarray, state: np.ndarray, stamp_ns: int, tick: int | None = None
-             ) -> tuple[np.ndarray | None, float]:
-        """Add the step of tick index `tick` (default: the tick after the previous step); return the newest
-        interval's probabilities (None on a window's first step) and completion. A step that does not
-        follow the previous one (a gap) starts a new window: no interval spans a gap."""
-        if tick is None:
-            tick = self.steps[-1][3] + 1 if self.steps else 0
-        elif self.steps and tick != self.steps[-1][3] + 1:
-            self.steps.clear()
-        self.steps.append((feature, state, stamp_ns, tick))
-        feats = np.stack([s[0] for s in self.steps])[None]
-        states = np.stack([s[1] for s in self.steps])[None]
-        probs, comp = self.engine.forward(feats, states)
-        return (probs[0, -1] if len(self.steps) > 1 else None), float(comp[0, -1])
-
-    @property
-    def window_stamps_ns(self) -> list[int]:
-        return [s[2] for s in self.steps]
-
-    @property
-    def window_start(self) -> int:
-        """Tick index of the window's first step (the newest step's own on a window's first step)."""
-        return self.steps[0][3]
+def load_engine(model_path: str | Path, *, device: str = "cpu", threads: int | None = None, precision: str = "fp32",
+                clip_path: str | None = None, expect: dict | None = None, compile: bool = False,
+                task: str | None = None, encoder_backend: str = "torch", calibration: Calibration | None = None,
+                kind: str = ARM_KIND) -> Engine:
+    """The Engine of the checkpoint at `model_path` (of `kind`: checkpoint.check_kind). `precision`: fp32,
+    bf16, fp16 (CUDA), int8 (openvino) or auto; `encoder_backend`: torch or openvino (a CLIP encoder's
+    tower; int8 is calibrated on `calibration`'s frames when no calibrated graph is cached). See
+    pipeline.backends for auto, the gate and the fallbacks."""
+    if threads:
+        torch.set_num_threads(threads)
+    model = load_checkpoint(model_path, expect=expect, clip_path=clip_path, kind=kind)
+    weights_id = model_id(model_path, model)  # before the encoder is cast or freed: covers CLIP's weights too
+    if task and task not in model.cfg.tasks:
+        raise ArmError(f"{model_path}: task {task!r} is not one of the checkpoint's tasks {list(model.cfg.tasks)}")
+    task_index = model.cfg.tasks.index(task) if task else 0
+    encoder = select_encoder(model, model_path, device=device, precision=precision, backend=encoder_backend,
+                             threads=threads, calibration=calibration, compile=compile, task_index=task_index)
+    return Engine(model, encoder, task_index=task_index, weights_id=weights_id, model_path=str(model_path))
 
 
 def mimo_windows(valid: np.ndarray, window: int) -> list[tuple[int, int]]:

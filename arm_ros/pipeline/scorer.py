@@ -1,0 +1,90 @@
+"""The causal scorer: ARM tick by tick, the one computation of the live node and `arm annotate --mode causal`.
+
+At each tick the window of the last <= `window` valid steps goes through the aggregator and the
+outputs of its newest frame are kept: the probabilities of the interval ending at it and its
+completion; the running progress (core.progress.RunningProgress) accumulates them. A step that
+does not follow the previous one (a gap: invalid or skipped ticks) starts a new window, so no
+interval spans a gap, the rule MIMO follows too (pipeline.engine). Both users build the scorer from
+the engine and one `ScorerSettings`, so "offline causal equals live" holds by construction.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from arm_ros.core.errors import ArmError
+from arm_ros.core.progress import MODES, RunningProgress
+from arm_ros.pipeline.engine import Engine
+
+
+@dataclass(frozen=True)
+class ScorerSettings:
+    """What decides a scorer's outputs beside the checkpoint (which gives the window, the reference
+    step count, the regress fraction and the anchor hold): `AnnotateOptions.scoring` and the node's
+    parameters of the same names, so the two paths cannot drift apart."""
+
+    progress_mode: str = "expected"  # accumulate expected increments or argmax classes (core.progress.MODES)
+    completion_threshold: float = 0.5  # completion probability that counts as complete (the progress anchor)
+
+    def __post_init__(self) -> None:
+        if self.progress_mode not in MODES:
+            raise ArmError(f"progress mode must be one of {MODES}, got {self.progress_mode!r}")
+        if not 0.0 <= self.completion_threshold <= 1.0:
+            raise ArmError(f"completion threshold must be in [0, 1], got {self.completion_threshold}")
+
+
+@dataclass(frozen=True)
+class Score:
+    """One tick's outputs, what ArmReward publishes."""
+
+    probs: np.ndarray | None  # (3,) p(regress, stagnant, progress) of the interval ending here; None: window's first
+    completion: float
+    progress: float  # running progress in [0, 1] after this tick
+    window_start: int  # tick index of the window's first step
+    window_stamps_ns: tuple[int, ...]  # newest input stamp of each step in the window, oldest first
+
+
+@dataclass(frozen=True)
+class _Step:
+    feature: np.ndarray
+    state: np.ndarray
+    stamp_ns: int
+    tick: int
+
+
+class CausalScorer:
+    """Push one valid step per tick, get its `Score`; `reset` at an episode boundary."""
+
+    def __init__(self, engine: Engine, settings: ScorerSettings = ScorerSettings()) -> None:
+        cfg = engine.cfg
+        self.engine, self.settings = engine, settings
+        self.steps: deque[_Step] = deque(maxlen=cfg.window)
+        self.running = RunningProgress(cfg.ref_progress_steps, cfg.regress_fraction, settings.progress_mode,
+                                       settings.completion_threshold, cfg.anchor_hold)
+
+    def reset(self, start: float = 0.0) -> None:
+        """A new episode: an empty window and the progress at `start` (a DAgger fragment starts where
+        the policy left the task, its progress_before)."""
+        self.steps.clear()
+        self.running.reset()
+        self.running.value = start
+
+    @property
+    def progress(self) -> float:
+        """The running progress: after the last pushed step, or the start before any."""
+        return self.running.value
+
+    def push(self, feature: np.ndarray, state: np.ndarray, stamp_ns: int, tick: int) -> Score:
+        """Add the step of tick index `tick` (its feature, 14-D state and newest input stamp) and score it."""
+        if self.steps and tick != self.steps[-1].tick + 1:
+            self.steps.clear()  # a gap: no interval spans it
+        self.steps.append(_Step(feature, state, stamp_ns, tick))
+        feats = np.stack([s.feature for s in self.steps])[None]
+        states = np.stack([s.state for s in self.steps])[None]
+        probs, comp = self.engine.forward(feats, states)
+        newest = probs[0, -1] if len(self.steps) > 1 else None
+        completion = float(comp[0, -1])
+        progress = self.running.update(newest, completion)
+        return Score(newest, completion, progress, self.steps[0].tick, tuple(s.stamp_ns for s in self.steps))
