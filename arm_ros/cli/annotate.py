@@ -72,7 +72,6 @@ def cmd_annotate(args: argparse.Namespace) -> int:
 
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
     from arm_ros.pipeline.scorer import ScorerSettings
-    from arm_ros.pipeline.weights import WeightOptions
 
     engine, preset, sampling = setup_inference(args)
     weights = WeightOptions(horizon=args.horizon, rule=args.rule, kappa=args.kappa, fps=args.fps,
