@@ -22,7 +22,6 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -33,9 +32,7 @@ from arm_ros.core.atomic import write_json
 from arm_ros.core.errors import ArmError
 from arm_ros.io.lerobot import episode_lengths
 from arm_ros.io.tables import write_table
-
-if TYPE_CHECKING:
-    from arm_ros.pipeline.annotate import AnnotateOptions, EpisodeAnnotation
+from arm_ros.pipeline.annotation import EpisodeAnnotation
 
 AWBC_SCHEMA = pa.schema([
     ("index", pa.int64()), ("episode_index", pa.int64()), ("episode", pa.string()), ("frame_index", pa.int64()),
@@ -45,6 +42,27 @@ SARM_SCHEMA = pa.schema([
     ("progress_sparse", pa.float32()), ("progress_dense", pa.float32())])
 MAPPING_FORMAT = "arm_ros.frame_mapping/1"
 STATS_FILE = "awbc_stats.json"
+
+
+@dataclass
+class WeightOptions:
+    """How the per-frame weights are made and checked (`arm annotate`'s weight options)."""
+
+    horizon: int = 32  # action horizon H in frames (RA-BC: LeRobot's chunk_size, the policy's)
+    rule: str = "awbc"  # core/awbc.RULES
+    kappa: float = 0.01  # RA-BC's kappa (LeRobot's rabc_kappa)
+    fps: float | None = None  # frames resampled at this rate (a LeRobot dataset's fps); None: one per message
+    stats_from: Path | None = None  # reuse the weight statistics of an earlier annotation (DIR/awbc_stats.json)
+    dataset_episodes: Path | None = None  # a LeRobot meta/episodes table (or CSV) the frame counts must match
+
+    def __post_init__(self) -> None:
+        """Refuse a bad option before any bag is annotated, not when the weights are written at the end."""
+        if self.rule not in awbc.RULES:
+            raise ArmError(f"weight rule must be one of {awbc.RULES}, got {self.rule!r}")
+        if self.horizon < 1:
+            raise ArmError(f"horizon must be at least 1 frame, got {self.horizon}")
+        if self.fps is not None and self.fps <= 0:
+            raise ArmError(f"fps must be positive, got {self.fps}")
 
 
 @dataclass(frozen=True)
@@ -87,7 +105,7 @@ def check_dataset_lengths(path: Path, frames: Sequence[EpisodeFrames], fps: floa
                            f"({'--fps ' + format(fps, 'g') if fps else 'one frame per control message'})")
 
 
-def weight_stats(frames: Sequence[EpisodeFrames], opts: AnnotateOptions
+def weight_stats(frames: Sequence[EpisodeFrames], opts: WeightOptions
                  ) -> tuple[awbc.GainStats, str | None, list[np.ndarray]]:
     """(statistics, where they came from if reused, each episode's gains): the dataset's own statistics,
     or with `opts.stats_from` those of an earlier annotation, frozen, so later bags share its scale."""
@@ -106,7 +124,7 @@ def weight_stats(frames: Sequence[EpisodeFrames], opts: AnnotateOptions
     return stats, source, gains
 
 
-def write_frame_outputs(annotations: Sequence[EpisodeAnnotation], out: Path, opts: AnnotateOptions,
+def write_frame_outputs(annotations: Sequence[EpisodeAnnotation], out: Path, opts: WeightOptions,
                         model_path: str, model_id: str, sources: Mapping[str, FrameSource]) -> np.ndarray:
     """Check, then write the four per-frame outputs; returns every frame's weight (dataset order)."""
     frames = [episode_frames(a, opts.fps) for a in annotations]
