@@ -4,8 +4,8 @@ The data path, room by room (docs/architecture.md draws it):
     core/      time, the causal 1 Hz sampling rule, presets, labels, progress, AW-BC, intervention rules
     io/        bags in and out, image decode, tables, plots, takeover fragments
     model/     the ARM network and its checkpoints
-    pipeline/  engine (MIMO and causal windows), caches, annotate, evaluate, replay
-    training/  labelled episodes, training loop, stage baseline
+    pipeline/  engine (MIMO and causal windows), caches, annotate and its result, replay
+    training/  labelled episodes, training loop, stage baseline, evaluate
     nodes/     the rclpy adapters (the only place, with cli/, that imports ROS)
     cli/       the `arm` command
     sim/       the ALOHA MuJoCo sim recorder

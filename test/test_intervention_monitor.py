@@ -15,8 +15,9 @@ from arm_ros.cli import main
 from arm_ros.core.intervention import REQUEST, TAKEOVER_END, TAKEOVER_START
 from arm_ros.core.labels import labels_path, load_labels
 from arm_ros.core.resources import resolve_model
-from arm_ros.pipeline.annotate import AnnotateOptions, annotate, reward_messages
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.annotate import AnnotateOptions, annotate
+from arm_ros.pipeline.annotation import reward_messages
+from arm_ros.pipeline.engine import load_engine
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -24,7 +25,7 @@ BAGS = Path(__file__).resolve().parent.parent / "bags"
 @pytest.fixture(scope="module")
 def streams(tmp_path_factory, trossen):
     """The ArmReward stream of each sample bag (offline causal: what reward_node publishes live)."""
-    engine = Engine(resolve_model(None))
+    engine = load_engine(resolve_model(None))
     anns, _ = annotate([BAGS], tmp_path_factory.mktemp("ann"), engine, trossen,
                        AnnotateOptions(mode="causal", plots=False, mcap=False))
     return {a.episode: [m for _, m in reward_messages(a, engine.model_id)] for a in anns}

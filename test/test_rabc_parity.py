@@ -13,7 +13,8 @@ import pytest
 from arm_ros.core import awbc
 from arm_ros.core.resources import resolve_model
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import load_engine
+from arm_ros.pipeline.weights import WeightOptions
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -112,8 +113,8 @@ def test_sample_bags_rabc_weights_match_lerobot(tmp_path, trossen, horizon):
     for b in sorted(p for p in BAGS.iterdir() if p.is_dir()):
         shutil.copytree(b, bags / b.name)
     out = tmp_path / "out"
-    annotate([bags], out, Engine(resolve_model(None)), trossen,
-             AnnotateOptions(rule="rabc", horizon=horizon, plots=False, mcap=False), cache_dir=tmp_path / "cache")
+    opts = AnnotateOptions(weights=WeightOptions(rule="rabc", horizon=horizon), plots=False, mcap=False)
+    annotate([bags], out, load_engine(resolve_model(None)), trossen, opts, cache_dir=tmp_path / "cache")
     sarm = pq.read_table(out / "sarm_progress.parquet").to_pydict()
     theirs = lerobot_rabc(sarm["index"], sarm["episode_index"], np.array(sarm["progress_sparse"]), horizon)
     table = pq.read_table(out / "awbc_weights.parquet").to_pydict()

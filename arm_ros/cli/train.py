@@ -187,13 +187,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from arm_ros.pipeline.evaluate import metrics, predict
+    from arm_ros.pipeline.scorer import ScorerSettings
     from arm_ros.training.dataset import LabelOptions, load_episodes
+    from arm_ros.training.evaluate import metrics, predict
 
     engine, preset, sampling = setup_inference(args)
     episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, sampling=sampling,
                              labels=LabelOptions(args.labels))
-    preds, rate = predict(engine, episodes, args.mode, args.completion_threshold, args.cache)
+    preds, rate = predict(engine, episodes, ScorerSettings(args.mode, args.completion_threshold), args.cache)
     results = {"ARM": {**metrics(episodes, preds, engine.cfg), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
         from arm_ros.training.stage_baseline import StageEngine, predict_stage

@@ -26,10 +26,10 @@ from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io.discover import bag_name, find_bags
-from arm_ros.pipeline.cache import EpisodeSteps, read_steps
+from arm_ros.pipeline.annotation import EpisodeAnnotation
+from arm_ros.pipeline.cache import EpisodeSteps, encode_cached, read_steps
 
 if TYPE_CHECKING:  # torch is imported only when a model is given
-    from arm_ros.pipeline.annotate import EpisodeAnnotation
     from arm_ros.pipeline.engine import Engine
 
 log = logging.getLogger("arm_ros.labeler")
@@ -174,17 +174,12 @@ class LabelSession:
 
 
 def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | None) -> EpisodeAnnotation:
-    """The model's outputs for one bag through `arm annotate`'s own functions (features, windows, progress)."""
-    from arm_ros.pipeline.annotate import AnnotateOptions, EpisodeAnnotation, causal_predictions, mimo_predictions
+    """The model's outputs for one bag through `arm annotate`'s own `annotate_episodes`."""
+    from arm_ros.pipeline.annotate import AnnotateOptions, EncodedEpisode, annotate_episodes  # torch: with a model
 
-    feats = engine.encode_cached(steps.images, steps.key, cache_dir)
-    opts = AnnotateOptions(mode=mode, plots=False, mcap=False)
-    if mode == "mimo":
-        probs, comp, progress, wstart = mimo_predictions(engine, [(feats, steps)], opts)[0]
-    else:
-        probs, comp, progress, wstart = causal_predictions(engine, feats, steps, opts)
-    return EpisodeAnnotation(steps.name, steps.tick_ns, steps.valid, probs, comp, progress, wstart, steps.newest_ns,
-                             steps.frame_ns, steps.warnings)
+    feats = encode_cached(engine.encoder, steps.images, steps.key, cache_dir)
+    (annotation,) = annotate_episodes(engine, [EncodedEpisode(steps.name, steps, feats)], AnnotateOptions(mode=mode))
+    return annotation
 
 
 def _finite(values: np.ndarray, digits: int = 4) -> list:

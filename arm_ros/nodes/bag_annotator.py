@@ -23,13 +23,10 @@ from arm_ros.core.resources import resolve_model, user_cache_dir
 from arm_ros.nodes.params import Param, declare
 from arm_ros.nodes.ros_env import configure_dds
 from arm_ros.nodes.ros_msgs import to_ros_reward
-from arm_ros.pipeline.annotate import (
-    AnnotateOptions,
-    EpisodeAnnotation,
-    annotate,
-    reward_messages,
-)
+from arm_ros.pipeline.annotate import AnnotateOptions, annotate
+from arm_ros.pipeline.annotation import EpisodeAnnotation, reward_messages
 from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.weights import WeightOptions
 
 PARAMS = [
     Param("paths", [], "bag directories, .mcap files or folders of them, to annotate"),
@@ -62,7 +59,8 @@ class BagAnnotator(Node):
             self.get_logger().error("parameter 'paths' is empty: give bag directories, .mcap files or folders")
             return 2
         engine = Engine(resolve_model(self.param("model_path")), threads=self.param("threads") or None)
-        opts = AnnotateOptions(mode=self.param("mode"), horizon=self.param("horizon"), rule=self.param("rule"))
+        opts = AnnotateOptions(mode=self.param("mode"),
+                               weights=WeightOptions(horizon=self.param("horizon"), rule=self.param("rule")))
         annotations, failures = annotate(paths, self.param("out"), engine, load_preset(self.param("preset")), opts,
                                          cache_dir=self.param("cache_dir"),
                                          on_episode=lambda a: self.publish_episode(a, engine.model_id))

@@ -4,9 +4,10 @@ The driver runs `annotate()` as usual (finding bags, skipping finished ones, par
 the dataset-wide outputs); only its runner changes. `RayRunner` starts a pool of actors that each
 load the model once (`num_gpus=1` each when the cluster has GPUs, else `threads` CPUs each) and
 hands them one bag at a time, two in flight per actor so an actor never waits for the driver.
-Every actor calls `annotate_jobs`, the function the local loop calls, and returns the bag's
-`EpisodeAnnotation` (kilobytes: per-tick outputs and control-frame stamps), never images or
-features. Bags and the step cache are read from paths every node can reach (a shared filesystem).
+Every actor calls `annotate_jobs` (and through it `annotate_episodes`), the function the local loop
+calls, and returns the bag's `EpisodeAnnotation` (kilobytes: per-tick outputs and control-frame
+stamps), never images or features. Bags and the step cache are read from paths every node can reach
+(a shared filesystem).
 
 Failures: an actor process that dies mid-bag (OOM, node loss, a kill) is restarted by Ray and
 the bag retried up to `max_retries` times; a bag that fails for its own reasons (an ArmError:
@@ -24,12 +25,8 @@ from pathlib import Path
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import Preset
 from arm_ros.core.sampling import Sampling
-from arm_ros.pipeline.annotate import (
-    AnnotateOptions,
-    BagJob,
-    EpisodeAnnotation,
-    annotate_jobs,
-)
+from arm_ros.pipeline.annotate import AnnotateOptions, BagJob, annotate_jobs
+from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.pipeline.engine import Engine
 
 IN_FLIGHT = 2  # bags queued per actor: one running, one waiting

@@ -1,2 +1,3 @@
-"""Training ARM: labelled episodes (steps + labels), the training loop, and the SARM-style stage baseline."""
-__all__ = ["dataset", "stage_baseline", "train"]
+"""Training ARM: labelled episodes (steps + labels), the training loop, the SARM-style stage baseline,
+and `arm eval`'s metrics on held-out episodes."""
+__all__ = ["dataset", "evaluate", "stage_baseline", "train"]

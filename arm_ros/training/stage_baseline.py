@@ -27,8 +27,8 @@ from arm_ros.core.labels import labels_from_progress
 from arm_ros.model.checkpoint import check_kind, load_config, save_checkpoint
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.network import ArmModel, mlp
+from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.pipeline.engine import Engine
-from arm_ros.pipeline.evaluate import EpisodePrediction
 from arm_ros.training.dataset import Episode
 from arm_ros.training.train import (
     TrainConfig,
@@ -136,9 +136,10 @@ class StageEngine(Engine):
 
 
 @torch.no_grad()
-def predict_stage(engine: StageEngine, episodes: list[Episode]) -> tuple[list[EpisodePrediction], float]:
+def predict_stage(engine: StageEngine, episodes: list[Episode]) -> tuple[list[EpisodeAnnotation], float]:
     """Per-tick progress (stage + fraction) / stages from each tick's causal window; tri-state from
-    its differences by the labelling rule, success when it reaches the last stage's end."""
+    its differences by the labelling rule, success when it reaches the last stage's end. Returned as
+    ARM's annotations are, so `arm eval` scores both alike."""
     t0 = time.perf_counter()
     w, k = engine.cfg.window, len(STAGE_BANDS)
     preds = []
@@ -152,5 +153,8 @@ def predict_stage(engine: StageEngine, episodes: list[Episode]) -> tuple[list[Ep
             progress[t] = (int(logits[0, -1].argmax()) + float(frac[0, -1])) / k
         cls = labels_from_progress(progress) + 1
         comp = (progress >= 1 - 0.5 / k).astype(np.float32)
-        preds.append(EpisodePrediction(np.eye(3, dtype=np.float32)[cls], comp, progress))
+        probs = np.concatenate([np.full((1, 3), np.nan, np.float32), np.eye(3, dtype=np.float32)[cls]])
+        window_start = np.maximum(np.arange(len(e.steps)) - w + 1, 0)
+        # completion is 0 or 1 here, so any threshold in (0, 1] calls the same episodes successful
+        preds.append(EpisodeAnnotation.of_steps(e.steps.name, e.steps, probs, comp, progress, window_start, 0.5))
     return preds, sum(len(e.steps) for e in episodes) / (time.perf_counter() - t0)

@@ -201,7 +201,7 @@ def batch_loss(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig)
 
 
 def evaluate_windows(model: ArmModel, episodes: list[Episode], tc: TrainConfig) -> dict[str, float]:
-    """Held-out loss and window-level accuracies (episode-level metrics live in pipeline.evaluate)."""
+    """Held-out loss and window-level accuracies (episode-level metrics live in training.evaluate)."""
     model.eval()
     chunks = chunks_of(episodes, model.cfg.window, tc.chunk)
     losses, correct, total, comp_correct, comp_total = [], 0, 0, 0, 0

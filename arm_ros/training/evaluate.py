@@ -7,50 +7,41 @@ and regress fraction: what the labels say, without the sim); tri-state accuracy 
 over labelled intervals; success identification on successful (SE) and failed (FE) episodes, an
 episode being called successful when the completion probability of its final state reaches the
 threshold (`core.progress.final_state_success`); throughput.
+
+Predictions are `EpisodeAnnotation`s made by `arm annotate`'s own `annotate_episodes` (MIMO), so what
+is scored is what `arm annotate` writes; the stage baseline's come in the same type.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from arm_ros.core.labels import completion_from_labels
-from arm_ros.core.progress import final_state_success, label_progress, reconstruct_predictions
+from arm_ros.core.progress import label_progress
 from arm_ros.model.config import ModelConfig
+from arm_ros.pipeline.annotate import AnnotateOptions, EncodedEpisode, annotate_episodes
+from arm_ros.pipeline.annotation import EpisodeAnnotation
+from arm_ros.pipeline.cache import encode_cached
 from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.scorer import ScorerSettings
 from arm_ros.training.dataset import Episode
 
 CLASSES = ("regress", "stagnant", "progress")
 
 
-@dataclass
-class EpisodePrediction:
-    probs: np.ndarray  # (N-1, 3)
-    completion: np.ndarray  # (N,)
-    progress: np.ndarray  # (N,)
-    threshold: float = 0.5  # completion probability that counts as complete
-
-    @property
-    def success(self) -> bool:
-        return final_state_success(self.completion, self.threshold)
-
-
-def predict(engine: Engine, episodes: list[Episode], mode: str = "expected", threshold: float = 0.5,
-            cache_dir: str | Path | None = None) -> tuple[list[EpisodePrediction], float]:
-    """MIMO predictions and reconstructed progress; returns them and steps per second (encode + aggregate)."""
+def predict(engine: Engine, episodes: list[Episode], scoring: ScorerSettings = ScorerSettings(),
+            cache_dir: str | Path | None = None) -> tuple[list[EpisodeAnnotation], float]:
+    """MIMO annotations of the episodes, all in one batch; returns them and steps per second (encode,
+    aggregate and progress)."""
     t0 = time.perf_counter()
-    feats = [engine.encode_cached(e.steps.images, e.steps.key, cache_dir) for e in episodes]
-    raw = engine.mimo([(f, e.steps.state, e.steps.valid) for f, e in zip(feats, episodes)])
-    seconds = time.perf_counter() - t0
-    cfg = engine.cfg
-    preds = [EpisodePrediction(probs, comp, reconstruct_predictions(probs, comp, cfg.ref_progress_steps,
-                                                                    cfg.regress_fraction, mode, threshold,
-                                                                    cfg.anchor_hold), threshold)
-             for probs, comp in raw]
+    encoded = [EncodedEpisode(e.steps.name, e.steps,
+                              encode_cached(engine.encoder, e.steps.images, e.steps.key, cache_dir))
+               for e in episodes]
+    preds = annotate_episodes(engine, encoded, AnnotateOptions(mode="mimo", scoring=scoring))
     n_steps = sum(len(e.steps) for e in episodes)
-    return preds, n_steps / seconds
+    return preds, n_steps / (time.perf_counter() - t0)
 
 
 def f1_scores(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
@@ -67,9 +58,9 @@ def _mse(errors: list[np.ndarray]) -> float:
     return float(np.concatenate(errors).mean()) if errors else float("nan")
 
 
-def episode_errors(e: Episode, p: EpisodePrediction, cfg: ModelConfig | None) -> dict:
+def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) -> dict:
     """One episode's squared progress errors (vs ground truth, vs the labels' own progress) and its
-    labelled intervals' true and predicted classes."""
+    labelled intervals' true and predicted classes (the interval (i, i+1]'s probabilities: probs[i+1])."""
     ok = e.steps.valid
     out = {"sq": None, "sq_labels": None}
     if e.labels.progress is not None:
@@ -78,12 +69,12 @@ def episode_errors(e: Episode, p: EpisodePrediction, cfg: ModelConfig | None) ->
         completion = completion_from_labels(e.labels.labels, e.labels.success)
         own = label_progress(e.labels.labels, completion, cfg.ref_progress_steps, cfg.regress_fraction)
         out["sq_labels"] = (p.progress[ok] - own[ok]) ** 2
-    t = e.interval_target
-    mask = (t >= 0) & ~np.isnan(p.probs).any(1)
-    return {**out, "y_true": t[mask], "y_pred": p.probs[mask].argmax(1)}
+    t, probs = e.interval_target, p.probs[1:]
+    mask = (t >= 0) & ~np.isnan(probs).any(1)
+    return {**out, "y_true": t[mask], "y_pred": probs[mask].argmax(1)}
 
 
-def metrics(episodes: list[Episode], preds: list[EpisodePrediction], cfg: ModelConfig | None = None) -> dict:
+def metrics(episodes: list[Episode], preds: list[EpisodeAnnotation], cfg: ModelConfig | None = None) -> dict:
     """Dataset metrics, and per episode the same (`per_episode`); `cfg` (the model's) gives the
     statistics for the labels' own progress."""
     errs = [episode_errors(e, p, cfg) for e, p in zip(episodes, preds)]
