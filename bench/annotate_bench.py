@@ -3,7 +3,7 @@ of 30 Hz, 3-camera 640x480 JPEG bags, for MIMO vs causal mode and several encode
 share of wall time per stage.
 
 Runs the functions `arm annotate` runs: pipeline.cache.read_encoded (seek, JPEG decode and resize
-in a decode thread, overlapping Engine.encode chunk by chunk), then the MIMO or causal predictions.
+in a decode thread, overlapping the encoder chunk by chunk), then the MIMO or causal predictions.
 Decode overlaps encode, so its share is what it adds to the wall time: the read_encoded time less
 the time the same frames take to encode alone, in the same chunks (measured in the same run);
 encode's share is that encoder-only time. On a shared machine the absolute figures are noisy; shares and ratios within a
@@ -35,7 +35,7 @@ def run(engine: Engine, bags: list[Path], mode: str) -> dict[str, float]:
     preset = load_preset(PRESET)
     opts = AnnotateOptions(mode=mode)
     t0 = time.perf_counter()
-    done = [read_encoded(b, preset, engine, Sampling()) for b in bags]
+    done = [read_encoded(b, preset, engine.encoder, Sampling()) for b in bags]
     t1 = time.perf_counter()
     if mode == "mimo":
         mimo_predictions(engine, [(feats, steps) for steps, feats in done], opts)
@@ -68,7 +68,7 @@ def main() -> None:
         run(engine, bags[:1], "mimo")  # warm-up: one-time allocations and type registration
         for mode in ("mimo", "causal"):
             r = run(engine, bags, mode)
-            print(f"{row.encoder:8} {row.backend:9} {engine.precision:10} {mode:7} {r['n']:6d} "
+            print(f"{row.encoder:8} {row.backend:9} {engine.encoder.precision:10} {mode:7} {r['n']:6d} "
                   f"{r['n'] / r['total']:10.1f} {100 * r['decode']:7.0f}% {100 * r['encode']:7.0f}% "
                   f"{100 * r['aggregate']:9.0f}%")
 

@@ -46,7 +46,7 @@ from arm_ros.model.config import ModelConfig  # noqa: E402
 from arm_ros.model.network import ArmModel  # noqa: E402
 from arm_ros.pipeline.backends import FLAGS, calibration_steps, cpu_info  # noqa: E402
 from arm_ros.pipeline.cache import STREAM_CHUNK, EpisodeSteps, read_encoded, read_steps  # noqa: E402
-from arm_ros.pipeline.engine import ENCODE_BATCH, Engine  # noqa: E402
+from arm_ros.pipeline.engine import Engine, load_engine  # noqa: E402
 from arm_ros.testing.clip_random import save_random_clip  # noqa: E402
 
 VIT_B32_GFLOP = 4.4  # per 224 px image, as the issue counts it
@@ -123,9 +123,9 @@ def make_engine(row: Row, device: str, bags: list[Path]) -> Engine:
     ckpt = clip_checkpoint() if row.encoder == "clip" else resolve_model(None)
     preset = load_preset(PRESET)
     calibration = (lambda cfg: calibration_steps(bags, preset, tuple(cfg.image_size), Sampling(), None))  # noqa: E731
-    engine = Engine(ckpt, device=device, precision=row.precision, compile=row.compile, encoder_backend=row.backend,
-                    calibration=calibration)
-    for note in engine.backend_notes:
+    engine = load_engine(ckpt, device=device, precision=row.precision, compile=row.compile,
+                         encoder_backend=row.backend, calibration=calibration)
+    for note in engine.encoder.notes:
         print(f"  [{row.encoder} {row.backend} {row.precision}] {note}")
     return engine
 
@@ -133,7 +133,7 @@ def make_engine(row: Row, device: str, bags: list[Path]) -> Engine:
 def time_encoder(engine: Engine, images: np.ndarray) -> float:
     """Seconds to encode `images` as read_encoded does, chunk by chunk into one Engine.encoding (batch
     size matters: on a CPU, small batches keep the activations in cache), without the decoding."""
-    chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
+    chunk = engine.encoder.batch_steps or STREAM_CHUNK
     t0 = time.perf_counter()
     encoding = engine.encoding()
     for k in range(0, len(images), chunk):
@@ -146,7 +146,7 @@ def time_end_to_end(engine: Engine, bags: list[Path]) -> float:
     """Seconds for read_encoded (decode overlapping encode) over the bags, then the MIMO aggregator."""
     preset = load_preset(PRESET)
     t0 = time.perf_counter()
-    done = [read_encoded(b, preset, engine, Sampling()) for b in bags]
+    done = [read_encoded(b, preset, engine.encoder, Sampling()) for b in bags]
     engine.mimo([(feats, steps.state, steps.valid) for steps, feats in done])
     return time.perf_counter() - t0
 
@@ -181,7 +181,7 @@ def measure(rows: list[Row], device: str, bags: list[Path], repeats: int) -> dic
     results = {}
     for row, engine in engines.items():
         n = len(images[tuple(engine.cfg.image_size)])
-        results[row] = {"precision": engine.precision, "images_s": 3 * n / best[row][0],
+        results[row] = {"precision": engine.encoder.precision, "images_s": 3 * n / best[row][0],
                         "samples_s": n / best[row][0], "e2e": n / best[row][1]}
     return results
 

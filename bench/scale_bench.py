@@ -45,7 +45,7 @@ from arm_ros.pipeline.annotate import (  # noqa: E402
 )
 from arm_ros.pipeline.cache import read_steps  # noqa: E402
 from arm_ros.pipeline.distributed import RayRunner  # noqa: E402
-from arm_ros.pipeline.engine import Engine  # noqa: E402
+from arm_ros.pipeline.engine import Engine, load_engine  # noqa: E402
 
 PRESET = load_preset("trossen_aloha")
 FLEET_EPISODES = 10_000
@@ -64,7 +64,7 @@ def machine() -> str:
 
 
 def run_single(bags: list[Path], threads: int, out: Path) -> dict:
-    engine = Engine(resolve_model(None), threads=threads)
+    engine = load_engine(resolve_model(None), threads=threads)
     t0 = time.perf_counter()
     anns, failures = annotate(bags, out, engine, PRESET, AnnotateOptions(plots=False, mcap=False))
     assert not failures, failures
@@ -80,7 +80,7 @@ def run_ray(bags: list[Path], workers: int, out: Path) -> dict:
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=200 * 2**20, log_to_driver=False)
     init_s = time.perf_counter() - t0
     try:
-        engine = Engine(resolve_model(None), threads=1)
+        engine = load_engine(resolve_model(None), threads=1)
         runner = RayRunner(None, threads=1, workers=workers)
         t1 = time.perf_counter()
         anns, failures = annotate(bags, out, engine, PRESET, AnnotateOptions(plots=False, mcap=False), runner=runner)
@@ -153,7 +153,7 @@ def measure_worker(bag: Path, engine: Engine, repeat: int) -> dict:
 def measure_driver(bags: list[Path], out: Path, repeat: int) -> dict:
     """Driver ms per episode: the map step's share (unpickle a result, save its part) and the final
     write_outputs' share (tables, with and without the per-episode MCAP and plot); fastest of `repeat`."""
-    engine = Engine(resolve_model(None), threads=1)
+    engine = load_engine(resolve_model(None), threads=1)
     anns, _ = annotate(bags, out / "a", engine, PRESET, AnnotateOptions(plots=False, mcap=False))
     blobs = [pickle.dumps(a, protocol=5) for a in anns]
 
@@ -174,7 +174,7 @@ def measure_driver(bags: list[Path], out: Path, repeat: int) -> dict:
 
 def backends(device: str) -> list[tuple[str, Engine]]:
     cnn, clip = resolve_model(None), clip_checkpoint()
-    return [(f"{name} {precision}", Engine(ckpt, threads=1, precision=precision, device=device))
+    return [(f"{name} {precision}", load_engine(ckpt, threads=1, precision=precision, device=device))
             for name, ckpt in (("cnn", cnn), ("clip", clip)) for precision in ("fp32", "bf16")]
 
 

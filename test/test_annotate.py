@@ -18,7 +18,7 @@ from arm_ros.pipeline.annotate import (
     AnnotateOptions,
     annotate,
 )
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import load_engine
 from arm_ros.pipeline.weights import AWBC_SCHEMA, SARM_SCHEMA
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
@@ -26,7 +26,7 @@ BAGS = Path(__file__).resolve().parent.parent / "bags"
 
 @pytest.fixture(scope="module")
 def engine():
-    return Engine(resolve_model(None))
+    return load_engine(resolve_model(None))
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_features_are_cached_per_encoder_and_reused_by_a_new_head(tmp_path, tros
     from arm_ros.model.checkpoint import load_checkpoint, save_checkpoint
 
     cache = tmp_path / "cache"
-    engine = Engine(resolve_model(None))
+    engine = load_engine(resolve_model(None))
     first, _ = annotate([bags / "episode_0901_drop"], tmp_path / "a", engine, trossen,
                         AnnotateOptions(plots=False, mcap=False), cache_dir=cache)
     (feature_file,) = (cache / "features").glob("*.npy")
@@ -132,7 +132,7 @@ def test_features_are_cached_per_encoder_and_reused_by_a_new_head(tmp_path, tros
     with torch.no_grad():  # a "retrained" head: same encoder, different aggregator
         model.aggregator.completion_head[-1].bias += 3.0
     save_checkpoint(model, tmp_path / "new_head")
-    second, _ = annotate([bags / "episode_0901_drop"], tmp_path / "b", Engine(tmp_path / "new_head"), trossen,
+    second, _ = annotate([bags / "episode_0901_drop"], tmp_path / "b", load_engine(tmp_path / "new_head"), trossen,
                          AnnotateOptions(plots=False, mcap=False), cache_dir=cache)
     assert list((cache / "features").glob("*.npy")) == [feature_file] and feature_file.stat().st_mtime_ns == stamp
     assert (second[0].completion > first[0].completion).all()

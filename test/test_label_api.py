@@ -130,9 +130,9 @@ def test_suggestions_are_what_arm_annotate_predicts(trossen, bag, tmp_path):
     from arm_ros.core.resources import resolve_model
     from arm_ros.labeler.episodes import suggestion_json
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
-    from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.engine import load_engine
 
-    engine = Engine(resolve_model(None), threads=1)
+    engine = load_engine(resolve_model(None), threads=1)
     for mode in ("mimo", "causal"):
         session = LabelSession.open([bag], trossen, Sampling(), engine=engine, mode=mode)
         assert session.image_size == tuple(engine.cfg.image_size)

@@ -15,7 +15,7 @@ from arm_ros.cli import main
 from arm_ros.core.resources import resolve_model
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
 from arm_ros.pipeline.distributed import CRASH_ENV, RayRunner
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import load_engine
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 TABLES = ("progress.parquet", "awbc_weights.parquet", "sarm_progress.parquet")
@@ -84,7 +84,7 @@ def test_worker_killed_mid_bag_is_retried(cluster, bags, single, tmp_path, monke
 
 
 def test_worker_dying_past_its_retries_fails_that_bag_only(cluster, bags, trossen, tmp_path, monkeypatch):
-    engine = Engine(resolve_model(None))
+    engine = load_engine(resolve_model(None))
     monkeypatch.setenv(CRASH_ENV, f"episode_0901_drop:{tmp_path / 'crashed'}")
     runner = RayRunner("local", max_retries=0)
     annotations, failures = annotate([bags], tmp_path / "out", engine, trossen, AnnotateOptions(plots=False),
@@ -110,7 +110,7 @@ class Interrupted(Exception):
 
 
 def test_interrupted_run_resumes_with_only_the_unfinished_bags(cluster, bags, single, trossen, tmp_path):
-    out, engine, opts = tmp_path / "out", Engine(resolve_model(None)), AnnotateOptions(plots=False)
+    out, engine, opts = tmp_path / "out", load_engine(resolve_model(None)), AnnotateOptions(plots=False)
 
     def interrupt(_):
         raise Interrupted  # as Ctrl-C would, right after the first bag's part file is saved

@@ -15,7 +15,7 @@ from arm_ros.core.resources import resolve_model
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS, stamp_ns
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import load_engine
 from arm_ros.testing import load
 from arm_ros.testing.synthetic import SyntheticSpec, write_synthetic
 
@@ -75,7 +75,7 @@ def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
         log = stop(node)
         listener.destroy_node()
     assert int(ticks[-1]["early_encoded"]) > 0, ticks[-1]
-    engine = Engine(resolve_model(None))
+    engine = load_engine(resolve_model(None))
     (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
                              AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",
                              sampling=Sampling(rate_hz=engine.cfg.rate_hz, latency_s=0.25))
@@ -101,7 +101,7 @@ def test_compressed_bag_played_twice_with_only_sim_time(rclpy_context, tmp_path,
     got: list[ArmReward] = []
     listener.create_subscription(ArmReward, "/reward_node/reward", got.append, 100)
     node = start_node("use_sim_time:=true")
-    engine = Engine(resolve_model(None))
+    engine = load_engine(resolve_model(None))
     (offline,), _ = annotate([bag], tmp_path / "out", engine, agilex, AnnotateOptions(mode="causal", plots=False,
                              mcap=False), sampling=Sampling(rate_hz=engine.cfg.rate_hz))
     ticks = offline.tick_ns[offline.valid]

@@ -240,17 +240,17 @@ def test_model_id_and_feature_key_cover_clip_weights(tmp_path):
     from arm_ros.model.checkpoint import save_checkpoint
     from arm_ros.model.config import ModelConfig
     from arm_ros.model.network import ArmModel
-    from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.engine import load_engine
     from arm_ros.testing.clip_random import save_random_clip
 
     clip = save_random_clip(tmp_path / "clip", seed=0)
     cfg = ModelConfig(encoder="clip", clip_path=str(clip), image_size=(32, 32), d_model=32, n_layers=1, n_heads=2)
     save_checkpoint(ArmModel(cfg), tmp_path / "ckpt")
-    first = Engine(tmp_path / "ckpt")
+    first = load_engine(tmp_path / "ckpt")
     shutil.rmtree(clip)
     save_random_clip(clip, seed=1)  # other CLIP weights behind the same clip_path
-    second = Engine(tmp_path / "ckpt")
-    assert first.model_id != second.model_id and first.encoder_id != second.encoder_id
+    second = load_engine(tmp_path / "ckpt")
+    assert first.model_id != second.model_id and first.encoder.id != second.encoder.id
 
 
 def test_model_id_covers_the_config(tmp_path):
@@ -273,10 +273,10 @@ def test_part_key_covers_precision_preset_and_code_version(tmp_path, episode, mo
     from arm_ros.core.presets import load_preset
     from arm_ros.core.sampling import Sampling
     from arm_ros.pipeline import annotate
-    from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.engine import load_engine
 
     preset = load_preset()
-    engines = {p: Engine(resolve_model(None), precision=p) for p in ("fp32", "bf16")}
+    engines = {p: load_engine(resolve_model(None), precision=p) for p in ("fp32", "bf16")}
     opts, sampling = annotate.AnnotateOptions(), Sampling()
     keys = {annotate._part_key(episode, engines[p], preset, opts, sampling) for p in engines}
     assert len(keys) == 2
@@ -288,19 +288,19 @@ def test_part_key_covers_precision_preset_and_code_version(tmp_path, episode, mo
 
 
 def test_a_checkpoint_of_the_wrong_kind_is_refused(tmp_path):
-    from arm_ros.pipeline.engine import Engine
-    from arm_ros.training.stage_baseline import StageEngine
+    from arm_ros.pipeline.engine import load_engine
+    from arm_ros.training.stage_baseline import load_stage_engine
 
     arm = resolve_model(None)
     with pytest.raises(ArmError, match="is an ARM model \\(--model\\), not a stage baseline"):
-        StageEngine(arm)  # what `arm eval --baseline models/arm_sim_cnn` does
+        load_stage_engine(arm)  # what `arm eval --baseline models/arm_sim_cnn` does
     stage = tmp_path / "stage"
     shutil.copytree(arm, stage)
     meta = json.loads((stage / "config.json").read_text())
     (stage / "config.json").write_text(json.dumps({**meta, "kind": "stage_baseline"}))
     with pytest.raises(ArmError, match="is a stage baseline from `arm train --stage-baseline` \\(--baseline\\), "
                                        "not an ARM model"):
-        Engine(stage)
+        load_engine(stage)
 
 
 def test_states_of_a_split_recording_match_the_source_exactly(tmp_path, episode, trossen):

@@ -39,15 +39,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from arm_ros.core.presets import load_preset
     from arm_ros.core.resources import resolve_model
     from arm_ros.pipeline.backends import calibrate, calibration_steps, try_precision
-    from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.engine import load_engine
 
     checkpoint = resolve_model(args.model)
-    engine = Engine(checkpoint, threads=args.threads, clip_path=args.clip_path)  # the torch fp32 reference
+    engine = load_engine(checkpoint, threads=args.threads, clip_path=args.clip_path)  # the torch fp32 reference
     preset = load_preset(args.preset)
     user = calibration_steps(args.paths, preset, tuple(engine.cfg.image_size), sampling_from(args, engine.cfg.rate_hz),
                              args.cache, n=args.steps)
-    ir = calibrate(engine, checkpoint, user)
-    _, result = try_precision(engine, checkpoint, "int8", user=user, threads=args.threads)
+    ir = calibrate(engine.model, checkpoint, user)
+    _, result = try_precision(engine.model, checkpoint, "int8", user=user, threads=args.threads)
     print(f"int8 tower calibrated on {int((~user.held_out).sum())} of {len(user.images)} steps from "
           f"{len(user.sources)} bag(s): {ir.parent}")
     print(f"equivalence gate {'passed' if result.passed else 'REFUSED'}: {result}")

@@ -69,13 +69,13 @@ def sampling_from(args: argparse.Namespace, rate_hz: float) -> Sampling:
 def setup_inference(args: argparse.Namespace) -> tuple:
     """(engine, preset, sampling) for the commands that run a trained model over bags."""
     from arm_ros.core.resources import resolve_model
-    from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.engine import load_engine
 
     preset: Preset = load_preset(args.preset)
-    engine = Engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
-                    clip_path=args.clip_path, encoder_backend=getattr(args, "encoder_backend", "torch"),
-                    calibration=_calibration(args, preset))
-    for note in engine.backend_notes:  # what auto picked and what the equivalence gate refused
+    engine = load_engine(resolve_model(args.model), device=args.device, threads=args.threads, precision=args.precision,
+                         clip_path=args.clip_path, encoder_backend=getattr(args, "encoder_backend", "torch"),
+                         calibration=_calibration(args, preset))
+    for note in engine.encoder.notes:  # what auto picked and what the equivalence gate refused
         print(f"arm: {note}", file=sys.stderr)
     return engine, preset, sampling_from(args, engine.cfg.rate_hz)
 

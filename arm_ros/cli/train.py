@@ -197,9 +197,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     preds, rate = predict(engine, episodes, ScorerSettings(args.mode, args.completion_threshold), args.cache)
     results = {"ARM": {**metrics(episodes, preds, engine.cfg), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
-        from arm_ros.training.stage_baseline import StageEngine, predict_stage
+        from arm_ros.training.stage_baseline import load_stage_engine, predict_stage
 
-        stage = StageEngine(args.baseline, device=args.device, threads=args.threads)
+        stage = load_stage_engine(args.baseline, device=args.device, threads=args.threads)
         sp, srate = predict_stage(stage, episodes)
         results["stage baseline"] = {**metrics(episodes, sp, stage.cfg), "steps_per_s": srate,
                                      "model": stage.model_id}

@@ -25,7 +25,7 @@ from arm_ros.nodes.ros_env import configure_dds
 from arm_ros.nodes.ros_msgs import to_ros_reward
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
 from arm_ros.pipeline.annotation import EpisodeAnnotation, reward_messages
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import load_engine
 from arm_ros.pipeline.weights import WeightOptions
 
 PARAMS = [
@@ -58,7 +58,7 @@ class BagAnnotator(Node):
         if not paths:
             self.get_logger().error("parameter 'paths' is empty: give bag directories, .mcap files or folders")
             return 2
-        engine = Engine(resolve_model(self.param("model_path")), threads=self.param("threads") or None)
+        engine = load_engine(resolve_model(self.param("model_path")), threads=self.param("threads") or None)
         opts = AnnotateOptions(mode=self.param("mode"),
                                weights=WeightOptions(horizon=self.param("horizon"), rule=self.param("rule")))
         annotations, failures = annotate(paths, self.param("out"), engine, load_preset(self.param("preset")), opts,

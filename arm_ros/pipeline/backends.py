@@ -4,10 +4,13 @@
 - `openvino`: the frozen CLIP vision tower on OpenVINO (arm_ros.model.openvino) in fp32, bf16 or
   int8, on the CPU.
 
+`select_encoder` picks one for a model and its checkpoint, as a `StepEncoder` (`TorchEncoder` or
+`OpenVinoEncoder`): what the Engine encodes with, and what its features depend on (`id`).
+
 `auto` reads the CPU's flags (/proc/cpuinfo): on openvino bf16 where AMX-BF16 is present, int8
 where only VNNI is (avx512_vnni, avx_vnni), fp32 otherwise; on torch bf16 wherever the CPU
 computes bf16 natively (amx_bf16, avx512_bf16), else fp32; on CUDA bf16 where the GPU has it, else
-fp16. What it picked, and why, is logged and kept in `Engine.backend_notes`.
+fp16. What it picked, and why, is logged and kept in the encoder's `notes`.
 
 Equivalence gate (openvino): on load the backend encodes a fixed set of steps and compares them
 with torch fp32. The lowest cosine over the frames must be >= 0.995, and the tri-state argmax of
@@ -33,7 +36,6 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -43,11 +45,13 @@ from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import Preset
 from arm_ros.core.sampling import Sampling
+from arm_ros.io.discover import find_bags
+from arm_ros.model.checkpoint import frozen_encoder_digest
 from arm_ros.model.config import ModelConfig
+from arm_ros.model.network import ArmModel
 from arm_ros.model.openvino import OpenVinoTower, TowerCache, TowerRun, calibrate_int8, ensure_fp32_ir, ov_version
-
-if TYPE_CHECKING:
-    from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.cache import read_steps
+from arm_ros.pipeline.encoding import ENCODE_BATCH, StepEncoder, StepEncoding
 
 log = logging.getLogger("arm_ros.backends")
 
@@ -63,6 +67,7 @@ SYNTHETIC_STEPS = 16
 HELD_OUT_STEPS = 8
 CALIBRATION_STEPS = 32
 BLANK_STD = 2.0  # a step whose pixels vary less than this (of 255) shows nothing
+AMP = {"bf16": torch.bfloat16, "fp16": torch.float16}  # torch's reduced precisions
 
 
 @dataclass(frozen=True)
@@ -189,66 +194,154 @@ def gate_steps(cache: TowerCache, cfg: ModelConfig, user: UserSteps | None) -> t
     return images, states
 
 
-def reference_features(engine: Engine, cache: TowerCache, images: np.ndarray) -> np.ndarray:
-    """Torch fp32 features of `images` (the engine's own encoder, still in fp32), cached per frame set."""
+def model_device(model: ArmModel) -> torch.device:
+    """Where the model's aggregator runs (the encoder beside it, unless OpenVINO runs the tower)."""
+    return next(model.aggregator.parameters()).device
+
+
+def features_id(model: ArmModel, computed_by: str) -> str:
+    """What step features depend on: the encoder's weights (a frozen CLIP's own, not its path) and
+    `computed_by` (torch's precision, or the OpenVINO graph's graph_id); the features cache's key."""
+    h = hashlib.sha256(computed_by.encode())
+    if model.encoder.trainable:
+        for name, tensor in sorted(model.encoder.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().numpy().tobytes())
+    else:  # CLIP's own weights, not its path: swapped weights must not be served stale features
+        h.update(frozen_encoder_digest(model).encode())
+    return h.hexdigest()[:12]
+
+
+def reference_features(model: ArmModel, cache: TowerCache, images: np.ndarray) -> np.ndarray:
+    """Torch fp32 features of `images` (the model's own encoder, still in fp32), cached per frame set."""
     path = cache.reference(hashlib.sha256(images.tobytes()).hexdigest()[:12])
     if path.is_file():
         return np.load(path)
     with torch.no_grad():
-        feats = np.concatenate([engine.model.encode_steps(torch.from_numpy(images[k:k + 8])).float().numpy()
+        feats = np.concatenate([model.encode_steps(torch.from_numpy(images[k:k + 8])).float().numpy()
                                 for k in range(0, len(images), 8)])
     with atomic_path(path) as tmp, tmp.open("wb") as f:
         np.save(f, feats)
     return feats
 
 
-def run_gate(engine: Engine, encode: Callable[[np.ndarray], np.ndarray], precision: str, images: np.ndarray,
-             states: np.ndarray, reference: np.ndarray) -> GateResult:
-    """Compare `encode` with the torch fp32 `reference` features on the gate's frames and windows."""
-    feats = encode(images)
+@torch.no_grad()
+def interval_argmax(model: ArmModel, feats: np.ndarray, states: np.ndarray, task_index: int) -> np.ndarray:
+    """The tri-state of every interval of windows (B, T, D), (B, T, 14) by the model's own aggregator in fp32."""
+    device = model_device(model)
+    f = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32)).to(device)
+    s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)).to(device)
+    interval, _ = model(f, s, torch.full((len(f),), task_index, dtype=torch.long, device=device))
+    return torch.softmax(interval.float(), -1).cpu().numpy().argmax(-1)
+
+
+def run_gate(model: ArmModel, precision: str, images: np.ndarray, feats: np.ndarray, states: np.ndarray,
+             reference: np.ndarray, task_index: int = 0) -> GateResult:
+    """Compare the features `feats` of `images` with their torch fp32 `reference` on the gate's frames and
+    windows (scored for the task `task_index`)."""
     n = images.shape[0] * images.shape[1]
     a, b = feats.reshape(n, -1), reference.reshape(n, -1)
     cosine = np.sum(a * b, 1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
-    idx = np.random.default_rng(0).integers(0, len(images), (GATE_WINDOWS, engine.cfg.window))
-    ref_probs, _ = engine.forward(reference[idx], states[idx])
-    new_probs, _ = engine.forward(feats[idx], states[idx])
-    differs = ref_probs.argmax(-1) != new_probs.argmax(-1)
+    idx = np.random.default_rng(0).integers(0, len(images), (GATE_WINDOWS, model.cfg.window))
+    differs = (interval_argmax(model, reference[idx], states[idx], task_index)
+               != interval_argmax(model, feats[idx], states[idx], task_index))
     return GateResult(precision, float(cosine.min()), float(differs.mean()), n, differs.size)
 
 
+class TorchEncoder:
+    """The model's own encoder in torch: the fp32 reference and the training path, or bf16/fp16.
+
+    A frozen encoder is cast to the reduced precision (it runs fastest cast, not autocast). torch.compile
+    specialises on shapes: batches are padded to ENCODE_BATCH so it compiles for that shape and for
+    single steps only.
+    """
+
+    backend = "torch"
+
+    def __init__(self, model: ArmModel, precision: str = "fp32", *, compile: bool = False,
+                 notes: Sequence[str] = ()) -> None:
+        self.model, self.precision, self.notes = model, precision, list(notes)
+        self.device = model_device(model)
+        self.amp = AMP.get(precision)
+        self.id = features_id(model, precision)  # of the weights as loaded, before the cast below
+        self.image_size, self.feature_dim = tuple(model.cfg.image_size), model.encoder.feature_dim
+        self.batch_steps = ENCODE_BATCH if compile else None
+        if self.amp is not None and not model.encoder.trainable:
+            model.encoder.to(self.amp)
+        if compile:
+            import torch._inductor.config as inductor  # torch's compiler, loaded only when asked for
+
+            inductor.freezing = True  # constant weights: lets inductor pre-pack them for oneDNN (inference only)
+        self._encode = torch.compile(model.encode_steps, dynamic=False) if compile else model.encode_steps
+
+    def encoding(self) -> StepEncoding:
+        return StepEncoding(TorchRun(self), self.feature_dim)
+
+    @torch.no_grad()
+    def encode_chunk(self, chunk: np.ndarray) -> np.ndarray:
+        """uint8 steps (N, cameras, H, W, 3), N <= ENCODE_BATCH -> float32 features (N, feature_dim)."""
+        n = len(chunk)
+        if self.batch_steps and 1 < n < ENCODE_BATCH:  # one step (the live node) has a shape of its own
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], ENCODE_BATCH - n, axis=0)])
+        x = torch.from_numpy(chunk).to(self.device)
+        with torch.autocast(self.device.type, dtype=self.amp or torch.bfloat16, enabled=self.amp is not None):
+            return self._encode(x).float().cpu()[:n].numpy()
+
+
+class TorchRun:
+    """TowerRun's interface over a TorchEncoder: each chunk is encoded as it is added."""
+
+    def __init__(self, encoder: TorchEncoder) -> None:
+        self.encoder, self.parts, self.steps = encoder, [], 0
+
+    def add(self, steps: np.ndarray) -> None:
+        self.parts.append(self.encoder.encode_chunk(steps))
+        self.steps += len(steps)
+
+    def result(self) -> np.ndarray:
+        return np.concatenate(self.parts)
+
+
 class OpenVinoEncoder:
-    """Steps (N, cameras, H, W, 3) -> features (N, cameras * dim): all cameras of all steps in one request."""
+    """CLIP's frozen tower on OpenVINO, once it passed the equivalence gate: all cameras of a chunk of
+    steps queued on the tower's streams at once."""
 
-    def __init__(self, tower: OpenVinoTower) -> None:
-        self.tower, self.precision = tower, tower.precision
-        self.gate: GateResult | None = None  # set once the tower has passed the equivalence gate
-        info = tower.ir.parent / "info.json"  # an int8 graph's features depend on its calibration
-        digest = hashlib.sha256(info.read_bytes() if info.is_file() else b"").hexdigest()[:8]
-        self.id = f"openvino-{self.precision}-{ov_version()}-{digest}"
+    backend = "openvino"
+    device = torch.device("cpu")
+    batch_steps = None
 
-    def encode(self, images: np.ndarray) -> np.ndarray:
-        run = TowerRun(self.tower)
-        run.add(images)
-        return run.result()
+    def __init__(self, tower: OpenVinoTower, gate: GateResult, model: ArmModel, notes: Sequence[str]) -> None:
+        self.tower, self.gate, self.precision, self.notes = tower, gate, tower.precision, list(notes)
+        self.id = features_id(model, graph_id(tower))
+        self.image_size, self.feature_dim = tuple(model.cfg.image_size), model.encoder.feature_dim
+
+    def encoding(self) -> StepEncoding:
+        return StepEncoding(TowerRun(self.tower), self.feature_dim)
 
 
-def _clip_cache(engine: Engine, checkpoint: Path) -> TowerCache:
-    cfg = engine.cfg
+def graph_id(tower: OpenVinoTower) -> str:
+    """Names a compiled tower: its precision, OpenVINO's version and, for int8, its calibration."""
+    info = tower.ir.parent / "info.json"  # an int8 graph's features depend on its calibration
+    digest = hashlib.sha256(info.read_bytes() if info.is_file() else b"").hexdigest()[:8]
+    return f"openvino-{tower.precision}-{ov_version()}-{digest}"
+
+
+def _clip_cache(cfg: ModelConfig, checkpoint: Path) -> TowerCache:
     if cfg.encoder != "clip":
         raise ArmError(f"{checkpoint}: the openvino backend runs CLIP's frozen vision tower; this checkpoint's "
                        f"encoder is {cfg.encoder!r} (use --encoder-backend torch)")
     return TowerCache.for_checkpoint(checkpoint, cfg.clip_path, tuple(cfg.image_size))
 
 
-def calibrate(engine: Engine, checkpoint: str | Path, user: UserSteps) -> Path:
-    """Quantise the engine's CLIP tower on the user's steps (less the held-out ones, kept as the gate's
+def calibrate(model: ArmModel, checkpoint: str | Path, user: UserSteps) -> Path:
+    """Quantise the model's CLIP tower on the user's steps (less the held-out ones, kept as the gate's
     frames for later loads) and cache it beside the checkpoint, replacing an earlier calibration."""
-    cfg = engine.cfg
-    cache = _clip_cache(engine, Path(checkpoint))
+    cfg = model.cfg
+    cache = _clip_cache(cfg, Path(checkpoint))
     _check_not_blank(user)
     held = user.held_out
     used = user.images[~held]
-    ir = calibrate_int8(cache, engine.model.encoder, tuple(cfg.image_size), used.reshape(-1, *used.shape[2:]),
+    ir = calibrate_int8(cache, model.encoder, tuple(cfg.image_size), used.reshape(-1, *used.shape[2:]),
                         len(cfg.cameras), list(user.sources))
     if held.any():
         with atomic_path(cache.frames) as tmp, tmp.open("wb") as f:
@@ -268,33 +361,36 @@ def _check_not_blank(user: UserSteps) -> None:
                        f"< {BLANK_STD}/255: a covered or stalled camera?); calibrate on frames of the task")
 
 
-def try_precision(engine: Engine, checkpoint: str | Path, precision: str, *, user: UserSteps | None = None,
-                  threads: int | None = None) -> tuple[OpenVinoEncoder, GateResult]:
+def try_precision(model: ArmModel, checkpoint: str | Path, precision: str, *, user: UserSteps | None = None,
+                  threads: int | None = None, task_index: int = 0) -> tuple[OpenVinoTower, GateResult]:
     """The tower at `precision` (exported, or calibrated on `user`, first if not cached) and its gate
     result. Raises ArmError for int8 when nothing is cached and there are no user steps."""
     checkpoint = Path(checkpoint)
-    cache = _clip_cache(engine, checkpoint)
+    cache = _clip_cache(model.cfg, checkpoint)
     if precision == "int8" and not cache.ir("int8").is_file():
         if user is None:
             raise ArmError(f"no int8 calibration cached in {cache.root} for this CLIP and OpenVINO "
                            f"{ov_version()} (run `arm calibrate BAGS --model {checkpoint}`)")
-        calibrate(engine, checkpoint, user)
+        calibrate(model, checkpoint, user)
     ir = cache.ir("int8") if precision == "int8" else \
-        ensure_fp32_ir(cache, engine.model.encoder, tuple(engine.cfg.image_size))
-    encoder = OpenVinoEncoder(OpenVinoTower(ir, precision, cache.blobs, threads))
-    images, states = gate_steps(cache, engine.cfg, user)
-    return encoder, run_gate(engine, encoder.encode, precision, images, states,
-                             reference_features(engine, cache, images))
+        ensure_fp32_ir(cache, model.encoder, tuple(model.cfg.image_size))
+    tower = OpenVinoTower(ir, precision, cache.blobs, threads)
+    images, states = gate_steps(cache, model.cfg, user)
+    reference = reference_features(model, cache, images)
+    run = TowerRun(tower)
+    run.add(images)
+    return tower, run_gate(model, precision, images, run.result(), states, reference, task_index)
 
 
-def load_openvino(engine: Engine, checkpoint: str | Path, precision: str, *, calibration: Calibration | None = None,
-                  threads: int | None = None) -> tuple[OpenVinoEncoder | None, list[str]]:
-    """The first precision from `precision` down that passes the gate (None: none did, use torch fp32),
-    and notes saying what was refused and why."""
-    _clip_cache(engine, Path(checkpoint))  # a cnn checkpoint fails here, before any bag is read
+def load_openvino(model: ArmModel, checkpoint: str | Path, precision: str, *,
+                  calibration: Calibration | None = None, threads: int | None = None,
+                  task_index: int = 0) -> tuple[tuple[OpenVinoTower, GateResult] | None, list[str]]:
+    """The tower at the first precision from `precision` down that passes the gate, with its result
+    (None: none did, use torch fp32), and notes saying what was refused and why."""
+    _clip_cache(model.cfg, Path(checkpoint))  # a cnn checkpoint fails here, before any bag is read
     notes: list[str] = []
     try:
-        user = calibration(engine.cfg) if calibration else None
+        user = calibration(model.cfg) if calibration else None
     except ArmError as exc:  # no valid step in the bags: each bag's own error is reported when it is annotated
         notes.append(f"no frames of yours for calibration and the gate ({exc})")
         user = None
@@ -302,28 +398,51 @@ def load_openvino(engine: Engine, checkpoint: str | Path, precision: str, *, cal
     for p, after in itertools.pairwise(chain):
         next_label = "torch fp32" if after == "torch" else f"openvino {after}"
         try:
-            encoder, result = try_precision(engine, checkpoint, p, user=user, threads=threads)
+            tower, result = try_precision(model, checkpoint, p, user=user, threads=threads, task_index=task_index)
         except ArmError as exc:  # no calibration, blank frames, a graph OpenVINO cannot convert or compile
             notes.append(f"{exc}; using {next_label}")
             log.warning("%s", notes[-1])
             continue
         if result.passed:
-            encoder.gate = result
             notes.append(f"openvino {p} passed the equivalence gate: {result}")
             log.info("%s", notes[-1])
-            return encoder, notes
+            return (tower, result), notes
         notes.append(f"{checkpoint}: openvino {p} refused by the equivalence gate: {result}; using {next_label}")
         log.warning("%s", notes[-1])
     return None, notes
+
+
+def select_encoder(model: ArmModel, checkpoint: str | Path, *, device: str = "cpu", precision: str = "fp32",
+                   backend: str = "torch", threads: int | None = None, calibration: Calibration | None = None,
+                   compile: bool = False, task_index: int = 0) -> StepEncoder:
+    """The encoder of `model` (loaded from `checkpoint`, beside which OpenVINO's cache lives) on `backend`
+    at `precision`: torch, or CLIP's tower on OpenVINO at the best precision from `precision` down that
+    passes the equivalence gate (scored for the task `task_index`), else torch fp32, the reference.
+
+    It prepares the model for that encoder: puts it on `device`, casts a frozen encoder to torch's
+    reduced precision, frees torch's CLIP once OpenVINO runs the tower (about 600 MB for ViT-B/32)."""
+    precision, note = resolve_precision(precision, backend, torch.device(device).type)
+    if compile and backend != "torch":
+        raise ArmError("compile is for the torch backend (OpenVINO compiles its graph itself)")
+    model.to(device)
+    notes = [note] if note else []
+    if backend == "openvino":
+        passed, tried = load_openvino(model, checkpoint, precision, calibration=calibration, threads=threads,
+                                      task_index=task_index)
+        notes += tried
+        if passed is not None:
+            tower, gate = passed
+            encoder = OpenVinoEncoder(tower, gate, model, notes)
+            model.encoder.clip = None  # the torch CLIP is not used again
+            return encoder
+        precision = "fp32"
+    return TorchEncoder(model, precision, compile=compile, notes=notes)
 
 
 def calibration_steps(paths: Sequence[str | Path], preset: Preset, image_size: tuple[int, int], sampling: Sampling,
                       cache_dir: str | Path | None, n: int = CALIBRATION_STEPS + HELD_OUT_STEPS) -> UserSteps:
     """The first `n` valid steps of the bags under `paths`, in the order they are annotated (read
     through the decoded-step cache, so annotating them afterwards decodes nothing twice)."""
-    from arm_ros.io.discover import find_bags
-    from arm_ros.pipeline.cache import read_steps
-
     images: list[np.ndarray] = []
     states: list[np.ndarray] = []
     sources: list[str] = []

@@ -1,8 +1,11 @@
-"""Decoded 1 Hz steps of an episode (frames at the encoder's size, 14-D state), cached on disk.
+"""The two disk caches: an episode's decoded 1 Hz steps (frames at the encoder's size, 14-D state),
+and their features per encoder.
 
-Decoding JPEGs dominates annotation time; the cache makes re-annotating a bag with a new head or
-retraining on the same bags cheap. The key covers the bag's files (size, mtime), the preset and
-every sampling parameter, so a changed input is never served stale.
+Decoding JPEGs dominates annotation time; the steps cache makes re-annotating a bag with a new head
+or retraining on the same bags cheap. Its key covers the bag's files (size, mtime), the preset and
+every sampling parameter, so a changed input is never served stale. The features cache is keyed by
+the steps' key and the encoder's id (its weights, backend and precision): a new head on the same
+encoder reuses the features.
 """
 from __future__ import annotations
 
@@ -13,7 +16,6 @@ import threading
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,9 +24,7 @@ from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling, Tick
 from arm_ros.io import EpisodeReader
 from arm_ros.io.discover import bag_fingerprint
-
-if TYPE_CHECKING:
-    from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.encoding import StepEncoder, encode
 
 STREAM_CHUNK = 8  # steps the decode thread hands the encoder at a time (24 frames of 3 cameras)
 
@@ -94,25 +94,48 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], sam
     return steps
 
 
-def read_encoded(bag: str | Path, preset: Preset, engine: Engine, sampling: Sampling, *,
-                 cache_dir: str | Path | None = None) -> tuple[EpisodeSteps, np.ndarray]:
-    """read_steps + Engine.encode_cached in one pass: unless the features are cached, the engine
-    encodes each chunk of steps as soon as it is decoded while the decode thread works on the next,
-    so decoding hides behind the encoder instead of adding to it. Chunks are small, so the encoder
-    starts early (but a torch.compile'd encoder, which pads every batch, gets full batches)."""
-    from arm_ros.pipeline.engine import ENCODE_BATCH
+def _features_path(key: str, encoder_id: str, cache_dir: str | Path | None) -> Path | None:
+    return None if cache_dir is None or not key else Path(cache_dir) / "features" / f"{key}-{encoder_id}.npy"
 
-    size = tuple(engine.cfg.image_size)
-    key = steps_key(bag, preset, size, sampling)
-    cached = engine.cached_features(key, cache_dir)
-    encoding = engine.encoding()
-    chunk = ENCODE_BATCH if engine.compiled else STREAM_CHUNK
-    steps = read_steps(bag, preset, size, sampling, cache_dir=cache_dir, chunk=chunk,
-                       on_chunk=None if cached is not None else encoding.add)
+
+def cached_features(key: str, encoder_id: str, cache_dir: str | Path | None) -> np.ndarray | None:
+    """The features of the steps with cache key `key` by the encoder `encoder_id`, None if not cached."""
+    path = _features_path(key, encoder_id, cache_dir)
+    return np.load(path) if path is not None and path.is_file() else None
+
+
+def store_features(feats: np.ndarray, key: str, encoder_id: str, cache_dir: str | Path | None) -> None:
+    path = _features_path(key, encoder_id, cache_dir)
+    if path is not None:
+        with atomic_path(path) as tmp, tmp.open("wb") as f:
+            np.save(f, feats)
+
+
+def encode_cached(encoder: StepEncoder, images: np.ndarray, key: str, cache_dir: str | Path | None) -> np.ndarray:
+    """The features of `images` (the steps with cache key `key`), memoised on disk per (key, encoder):
+    re-annotating the same bags with a new head (same encoder) reuses the features."""
+    feats = cached_features(key, encoder.id, cache_dir)
+    if feats is None:
+        feats = encode(encoder, images)
+        store_features(feats, key, encoder.id, cache_dir)
+    return feats
+
+
+def read_encoded(bag: str | Path, preset: Preset, encoder: StepEncoder, sampling: Sampling, *,
+                 cache_dir: str | Path | None = None) -> tuple[EpisodeSteps, np.ndarray]:
+    """read_steps + encode_cached in one pass: unless the features are cached, the encoder encodes
+    each chunk of steps as soon as it is decoded while the decode thread works on the next, so
+    decoding hides behind the encoder instead of adding to it. Chunks are small, so the encoder
+    starts early (but a torch.compile'd encoder, which pads every batch, gets full batches)."""
+    key = steps_key(bag, preset, encoder.image_size, sampling)
+    cached = cached_features(key, encoder.id, cache_dir)
+    encoding = encoder.encoding()
+    steps = read_steps(bag, preset, encoder.image_size, sampling, cache_dir=cache_dir,
+                       chunk=encoder.batch_steps or STREAM_CHUNK, on_chunk=None if cached is not None else encoding.add)
     if cached is not None:
         return steps, cached
     feats = encoding.features()
-    engine.store_features(feats, key, cache_dir)
+    store_features(feats, key, encoder.id, cache_dir)
     return steps, feats
 
 

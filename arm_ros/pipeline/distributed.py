@@ -27,7 +27,7 @@ from arm_ros.core.presets import Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.pipeline.annotate import AnnotateOptions, BagJob, annotate_jobs
 from arm_ros.pipeline.annotation import EpisodeAnnotation
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.engine import Engine, load_engine
 
 IN_FLIGHT = 2  # bags queued per actor: one running, one waiting
 CRASH_ENV = "ARM_RAY_CRASH_ONCE"  # test hook "BAG_NAME:MARKER_FILE": the worker exits on that bag once
@@ -57,12 +57,13 @@ class AnnotateWorker:
 
     def __init__(self, setup: WorkerSetup) -> None:
         self.setup = setup
-        self.engine = Engine(setup.model_path, device=setup.device, threads=setup.threads,
-                             precision=setup.precision, clip_path=setup.clip_path,
-                             encoder_backend=setup.encoder_backend, task=setup.task)
+        self.engine = load_engine(setup.model_path, device=setup.device, threads=setup.threads,
+                                  precision=setup.precision, clip_path=setup.clip_path,
+                                  encoder_backend=setup.encoder_backend, task=setup.task)
 
-    def checkpoint_id(self) -> str:
-        return _checkpoint_id(self.engine)
+    def weights_id(self) -> str:
+        """The id of the weights this actor loaded (not of its device or backend): the driver's, or refused."""
+        return self.engine.weights_id
 
     def run(self, job: BagJob) -> EpisodeAnnotation | str:
         """The bag's annotation, or its error message when the bag itself is bad."""
@@ -108,7 +109,7 @@ class RayRunner:
         try:
             gpus = int(ray.cluster_resources().get("GPU", 0))
             setup = self._setup(engine, "cuda" if gpus else "cpu", preset, opts, sampling, cache_dir)
-            actors = self._start_actors(ray, setup, gpus, len(jobs), _checkpoint_id(engine))
+            actors = self._start_actors(ray, setup, gpus, len(jobs), engine.weights_id)
             self.startup_s = time.perf_counter() - t0
             yield from self._dispatch(ray, actors, jobs)
         finally:
@@ -121,8 +122,8 @@ class RayRunner:
                cache_dir: str | Path | None) -> WorkerSetup:
         """The driver's engine settings, with absolute paths (workers may run elsewhere)."""
         task = engine.cfg.tasks[engine.task_index] if engine.cfg.tasks else None
-        return WorkerSetup(str(Path(engine.model_path).resolve()), engine.precision,
-                           "openvino" if engine.ov_encoder else "torch", engine.cfg.clip_path or None, task, device,
+        return WorkerSetup(str(Path(engine.model_path).resolve()), engine.encoder.precision,
+                           engine.encoder.backend, engine.cfg.clip_path or None, task, device,
                            self.threads, preset, opts, sampling,
                            str(Path(cache_dir).resolve()) if cache_dir is not None else None,
                            os.environ.get(CRASH_ENV))
@@ -144,14 +145,14 @@ class RayRunner:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         return max(1, min(gpus or cpus // self.threads, bags))
 
-    def _start_actors(self, ray, setup: WorkerSetup, gpus: int, bags: int, checkpoint: str) -> list:
+    def _start_actors(self, ray, setup: WorkerSetup, gpus: int, bags: int, weights_id: str) -> list:
         """Start the pool and wait for every actor's model; each must load the driver's checkpoint."""
         worker = ray.remote(AnnotateWorker).options(
             num_cpus=self.threads, num_gpus=1 if gpus else 0, max_restarts=-1, max_task_retries=self.max_retries)
         actors = [worker.remote(setup) for _ in range(self._worker_count(ray, gpus, bags))]
-        for got in ray.get([a.checkpoint_id.remote() for a in actors]):
-            if got != checkpoint:
-                raise ArmError(f"{setup.model_path}: a Ray worker loaded model {got}, the driver {checkpoint}; "
+        for got in ray.get([a.weights_id.remote() for a in actors]):
+            if got != weights_id:
+                raise ArmError(f"{setup.model_path}: a Ray worker loaded model {got}, the driver {weights_id}; "
                                "every node must see the same checkpoint at this path")
         return actors
 
@@ -179,11 +180,6 @@ class RayRunner:
                 result = f"{job.bag}: a Ray worker died on every try ({tries} of {tries}; last: {first})"
             submit(actor)
             yield job, result
-
-
-def _checkpoint_id(engine: Engine) -> str:
-    """model_id less what the device and backend add: what driver and workers must agree on."""
-    return engine.model_id.removesuffix(engine.backend_suffix)
 
 
 def _import_ray():

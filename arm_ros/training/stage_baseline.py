@@ -7,7 +7,7 @@ by construction, so the baseline cannot represent a drop or a stall, which is wh
 tri-state formulation addresses.
 
 A stage checkpoint is an ARM checkpoint (encoder and aggregator, loaded by the one checkpoint
-loader through `Engine`) with the stage heads beside it in `stage_heads.safetensors`, and
+loader through `load_engine`) with the stage heads beside it in `stage_heads.safetensors`, and
 `"kind": "stage_baseline"` in its config.json. It trains with ARM's chunked batches and schedule.
 """
 from __future__ import annotations
@@ -28,7 +28,8 @@ from arm_ros.model.checkpoint import check_kind, load_config, save_checkpoint
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.network import ArmModel, mlp
 from arm_ros.pipeline.annotation import EpisodeAnnotation
-from arm_ros.pipeline.engine import Engine
+from arm_ros.pipeline.backends import StepEncoder
+from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.training.dataset import Episode
 from arm_ros.training.train import (
     TrainConfig,
@@ -120,19 +121,24 @@ def train_stage(train_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out
 
 
 class StageEngine(Engine):
-    """Engine over a stage-baseline checkpoint: ARM's engine (same encode path) plus the stage heads."""
+    """Engine over a stage-baseline model: ARM's engine (same encode path) plus the stage heads."""
 
-    checkpoint_kind = KIND
+    def __init__(self, model: ArmModel, encoder: StepEncoder, heads: StageHeads, *, weights_id: str = "",
+                 model_path: str = "") -> None:
+        super().__init__(model, encoder, weights_id=weights_id, model_path=model_path)
+        self.heads = heads.eval().to(self.device)
 
-    def __init__(self, path: str | Path, device: str = "cpu", threads: int | None = None) -> None:
-        _, meta = load_config(path)
-        check_kind(Path(path), meta, KIND)  # an ARM checkpoint here would run untrained stage heads
-        if not (Path(path) / STAGE_WEIGHTS).is_file():
-            raise ArmError(f"{path}: a stage-baseline checkpoint without its {STAGE_WEIGHTS}")
-        super().__init__(path, device=device, threads=threads)
-        self.heads = StageHeads(self.cfg)
-        self.heads.load_state_dict(load_file(Path(path) / STAGE_WEIGHTS))
-        self.heads.eval().to(self.device)
+
+def load_stage_engine(path: str | Path, device: str = "cpu", threads: int | None = None) -> StageEngine:
+    """The StageEngine of the stage-baseline checkpoint at `path`."""
+    _, meta = load_config(path)
+    check_kind(Path(path), meta, KIND)  # an ARM checkpoint here would run untrained stage heads
+    if not (Path(path) / STAGE_WEIGHTS).is_file():
+        raise ArmError(f"{path}: a stage-baseline checkpoint without its {STAGE_WEIGHTS}")
+    arm = load_engine(path, device=device, threads=threads, kind=KIND)
+    heads = StageHeads(arm.cfg)
+    heads.load_state_dict(load_file(Path(path) / STAGE_WEIGHTS))
+    return StageEngine(arm.model, arm.encoder, heads, weights_id=arm.weights_id, model_path=arm.model_path)
 
 
 @torch.no_grad()

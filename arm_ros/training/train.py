@@ -6,7 +6,7 @@ consecutive ticks (overlapping by window-1, with a random offset per epoch): a c
 encoded once and all its windows are cut from the encoded steps, so a trainable encoder runs 1.5
 times per window (chunk 12, window 5) instead of 5 times. With a frozen encoder (clip) each step is
 encoded once for the whole run, through the engine's on-disk feature cache
-(`Engine.encode_cached`), and epochs cost only the aggregator.
+(`pipeline.cache.encode_cached`), and epochs cost only the aggregator.
 
 Augmentation: for a trainable encoder, random shifts (up to 4 px) and brightness/contrast jitter
 per chunk; for frozen features, Gaussian noise on the features (`feature_noise`, in units of the
@@ -34,6 +34,8 @@ from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE, arm_loss
 from arm_ros.model.network import ArmModel
+from arm_ros.pipeline.cache import encode_cached
+from arm_ros.pipeline.engine import load_engine
 from arm_ros.training.dataset import Episode, dataset_statistics
 
 RECIPES = {
@@ -243,13 +245,11 @@ def frozen_features(model: ArmModel, episodes: list[Episode], tc: TrainConfig,
                     cache_dir: str | Path | None) -> ArmModel:
     """Encode every step of `episodes` once with the frozen encoder, through the engine's feature
     cache; returns the engine's model, which the training then fits (its encoder is shared)."""
-    from arm_ros.pipeline.engine import Engine
-
     with tempfile.TemporaryDirectory(prefix="arm_train_") as tmp:
         save_checkpoint(model, Path(tmp) / "init")
-        engine = Engine(Path(tmp) / "init", device=tc.device, precision="bf16" if tc.bf16 else "fp32")
+        engine = load_engine(Path(tmp) / "init", device=tc.device, precision="bf16" if tc.bf16 else "fp32")
     for e in tqdm(episodes, desc="encoding steps", unit="bag", leave=False):
-        e.features = engine.encode_cached(e.steps.images, e.steps.key, cache_dir)
+        e.features = encode_cached(engine.encoder, e.steps.images, e.steps.key, cache_dir)
     return engine.model.float()
 
 
