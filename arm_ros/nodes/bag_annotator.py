@@ -17,6 +17,7 @@ from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 
+from arm_ros.core import awbc
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import DEFAULT_PRESET, load_preset
 from arm_ros.core.resources import resolve_model, user_cache_dir
@@ -33,9 +34,10 @@ PARAMS = [
     Param("out", "annotations", "output directory"),
     Param("model_path", "", "checkpoint directory; empty = the bundled model"),
     Param("preset", DEFAULT_PRESET, "topic preset: a name in config/presets/ or a YAML file"),
-    Param("mode", "mimo", "mimo (the paper's parallel windows) | causal (the live node's sliding window)"),
-    Param("horizon", 32, "AW-BC action horizon H, in control frames", 1, 1_000_000),
-    Param("rule", "awbc", "sample-weight rule: awbc | rabc"),
+    Param("mode", AnnotateOptions.mode, "mimo (the paper's parallel windows) | causal (the live node's sliding "
+          "window)"),
+    Param("horizon", WeightOptions.horizon, "AW-BC action horizon H, in control frames", 1, 1_000_000),
+    Param("rule", WeightOptions.rule, "sample-weight rule: " + " | ".join(awbc.RULES)),
     Param("publish", False, "publish each episode's ArmReward stream on ~/reward"),
     Param("cache_dir", str(user_cache_dir()), "decoded-step cache directory"),
     Param("threads", 0, "torch CPU threads; 0 = torch's default", 0, 1024),
