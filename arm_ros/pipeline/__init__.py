@@ -1,5 +1,6 @@
-"""From decoded steps to ARM's outputs: the inference engine (MIMO windows), the causal scorer of the
-live node and `--mode causal` (`scorer`), the on-disk step and feature caches, `arm annotate` and
-its per-frame outputs for policy training (`weights`), the annotation result and its ArmReward
-stream (`annotation`), and the offline replay of the intervention rules."""
-__all__ = ["annotate", "annotation", "cache", "engine", "replay", "scorer", "weights"]
+"""From decoded steps to ARM's outputs: the inference engine (MIMO windows) and the encoder interface
+it takes (`encoding`), the causal scorer of the live node and `--mode causal` (`scorer`), the on-disk
+step and feature caches, `arm annotate` and its per-frame outputs for policy training (`weights`),
+the annotation result and its ArmReward stream (`annotation`), and the offline replay of the
+intervention rules."""
+__all__ = ["annotate", "annotation", "cache", "encoding", "engine", "replay", "scorer", "weights"]
