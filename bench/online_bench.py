@@ -38,7 +38,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 
 from arm_ros.core.resources import resolve_model  # noqa: E402
 from arm_ros.core.time import stamp_ns  # noqa: E402
-from arm_ros.pipeline.backends import FLAGS, cpu_info  # noqa: E402
+from arm_ros.core.cpu import FLAGS, cpu_info  # noqa: E402
 from arm_ros.testing.load import cpu_hog  # noqa: E402
 
 HERE = Path(__file__).parent

@@ -254,7 +254,7 @@ def figure(rows: dict[str, dict], path: Path, subtitle: str) -> None:
 
 
 def machine() -> str:
-    from arm_ros.pipeline.backends import FLAGS, cpu_info
+    from arm_ros.core.cpu import FLAGS, cpu_info
 
     name, flags = cpu_info()
     shown = " ".join(f for f in FLAGS if f in flags) or "none of " + ", ".join(FLAGS)

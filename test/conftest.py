@@ -50,3 +50,12 @@ def spin_until(node, predicate, timeout_s: float = 15.0) -> bool:
             return False
         rclpy.spin_once(node, timeout_sec=0.05)
     return True
+
+
+def pytest_report_header(config) -> str:  # noqa: ANN001 - pytest's Config
+    """The CPU class the CPU-dependent expectations follow (core.cpu; ONEDNN_MAX_CPU_ISA caps it)."""
+    from arm_ros.core.cpu import cpu_class, cpu_info
+
+    name, flags = cpu_info()
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA")
+    return f"cpu: {name}, class {cpu_class(flags)}" + (f" (ONEDNN_MAX_CPU_ISA={cap})" if cap else "")

@@ -26,14 +26,18 @@ from arm_ros.io.typestore import typestore
 from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.model.openvino import TowerCache, calibrate_int8, ov_version
 from arm_ros.pipeline import backends
-from arm_ros.pipeline.backends import UserSteps, auto_precision, calibration_steps, cpu_info, fallbacks
+from arm_ros.core.cpu import NATIVE_BF16 as BF16_FLAGS
+from arm_ros.core.cpu import cpu_class, cpu_info, native_precision
+from arm_ros.pipeline.backends import UserSteps, auto_precision, calibration_steps, emulation_warning, fallbacks
 from arm_ros.pipeline.cache import read_encoded, read_steps
 from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.testing.clip_random import save_random_clip
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 BAG = BAGS / "episode_0900_regrasp"
-NATIVE_BF16 = bool(cpu_info()[1] & backends.NATIVE_BF16)
+FLAGS = cpu_info()[1]  # less what ONEDNN_MAX_CPU_ISA caps: the suite follows the CPU class it runs as
+NATIVE_BF16 = bool(FLAGS & BF16_FLAGS)
+OV_KEEPS_BF16 = "avx512f" in FLAGS  # OpenVINO runs a bf16 hint on AVX-512 (emulated without avx512_bf16), f32 on AVX2
 
 
 @pytest.fixture(scope="module")
@@ -65,12 +69,14 @@ def cosines(a: np.ndarray, b: np.ndarray, cameras: int = 3) -> np.ndarray:
     return (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
 
 
-def test_auto_reads_the_cpu_flags(tmp_path):
+def test_auto_reads_the_cpu_flags(tmp_path, monkeypatch):
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)  # the fake cpuinfo's flags, uncapped
     amx, vnni, none = frozenset({"amx_bf16", "amx_int8", "avx512_vnni"}), frozenset({"avx512_vnni"}), frozenset()
     assert auto_precision("openvino", "cpu", amx)[0] == "bf16"
     assert auto_precision("openvino", "cpu", vnni)[0] == "int8"
     assert auto_precision("openvino", "cpu", frozenset({"avx_vnni"}))[0] == "int8"
-    assert auto_precision("openvino", "cpu", none)[0] == "fp32"
+    assert auto_precision("openvino", "cpu", none) == (
+        "int8", "a avx2 CPU without VNNI runs int8 (overflow-safe) faster than fp32")
     assert auto_precision("torch", "cpu", frozenset({"avx512_bf16"}))[0] == "bf16"
     assert auto_precision("torch", "cpu", vnni)[0] == "fp32"
     assert fallbacks("int8", vnni) == ["int8", "fp32", "torch"]  # emulated bf16 is not worth a try
@@ -81,6 +87,42 @@ def test_auto_reads_the_cpu_flags(tmp_path):
                        "processor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
     assert cpu_info(cpuinfo) == ("Test CPU 9000", frozenset({"fpu", "avx512f", "avx512_vnni"}))
     assert cpu_info(tmp_path / "missing") == ("unknown", frozenset())
+
+
+def test_cpu_classes_and_the_isa_cap(tmp_path, monkeypatch):
+    """ONEDNN_MAX_CPU_ISA (which torch's and OpenVINO's oneDNN honour) caps the flags the precision choice
+    reads, so a suite written on an AMX machine can be run as an AVX2 one."""
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("model name\t: Sapphire\nflags\t\t: fma avx2 avx512f avx512bw avx512_vnni avx512_bf16 "
+                       "amx_tile amx_bf16 amx_int8\n")
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    assert cpu_class(cpu_info(cpuinfo)[1]) == "amx" and native_precision(cpu_info(cpuinfo)[1]) == "bf16"
+    expected = {"AVX512_CORE_BF16": ("avx512-bf16", "bf16"), "AVX512_CORE_VNNI": ("avx512-vnni", "int8"),
+                "AVX512_CORE": ("avx512", "fp32"), "avx2": ("avx2", "fp32")}
+    for isa, (cls, native) in expected.items():
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", isa)
+        flags = cpu_info(cpuinfo)[1]
+        assert (cpu_class(flags), native_precision(flags)) == (cls, native), isa
+    assert cpu_info(cpuinfo)[1] == {"fma", "avx2"}
+    assert auto_precision("openvino", "cpu", cpu_info(cpuinfo)[1])[0] == "int8"
+    assert auto_precision("torch", "cpu", cpu_info(cpuinfo)[1])[0] == "fp32"
+
+
+def test_bf16_where_the_cpu_emulates_it_is_warned_about(monkeypatch, capsys, tmp_path):
+    """Asked for bf16 on a CPU without native bf16, every engine (the CLI's, the node's, the labeller's all
+    resolve the precision here) says that it runs emulated and points to auto; with native bf16, nothing."""
+    assert emulation_warning("bf16", "cpu", frozenset({"avx512_bf16"})) == ""
+    assert emulation_warning("fp32", "cpu", frozenset()) == ""
+    assert emulation_warning("bf16", "cuda", frozenset()) == ""
+    warning = emulation_warning("bf16", "cpu", frozenset({"avx2"}))
+    assert "avx2 CPU has no native bf16" in warning and "--precision auto" in warning
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")  # any machine runs as an AVX2 one
+    assert backends.resolve_precision("bf16", "torch", "cpu") == ("bf16", emulation_warning("bf16", "cpu",
+                                                                                           cpu_info()[1]))
+    args = [str(BAG), "--preset", "trossen_aloha", "--no-plots", "--no-mcap", "--precision", "bf16"]
+    assert main(["annotate", *args, "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("runs emulated") == 1 and "arm: precision bf16: this avx2 CPU" in err
 
 
 @pytest.mark.parametrize("backend, precision, device, match", [
@@ -102,7 +144,9 @@ def test_every_precision_passes_the_gate_and_matches_torch(clip_ckpt, user, refe
     assert engine.model_id == f"{reference.model_id}+openvino-{precision}"
     assert engine.encoder.id != reference.encoder.id  # features cached per backend and precision
     hint = engine.encoder.tower.compiled.get_property("INFERENCE_PRECISION_HINT")
-    assert hint.get_type_name() == ("bf16" if precision == "bf16" and NATIVE_BF16 else "f32")
+    assert hint.get_type_name() == ("bf16" if precision == "bf16" and OV_KEEPS_BF16 else "f32")
+    warned = [n for n in engine.encoder.notes if "runs emulated" in n]
+    assert len(warned) == (precision == "bf16" and not NATIVE_BF16)
     steps = read_steps(BAG, trossen, (32, 32))
     got, want = engine.encode(steps.images), reference.encode(steps.images)
     assert got.shape == want.shape and cosines(got, want).min() >= backends.GATE_MIN_COSINE

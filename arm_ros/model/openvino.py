@@ -146,14 +146,21 @@ def _root_logger_kept() -> Iterator[None]:
 
 def quantize_tower(model, frames: np.ndarray, frames_per_item: int):
     """NNCF post-training int8 quantisation of `model`, its activation ranges measured on `frames`
-    (uint8 (N, H, W, 3)), fed `frames_per_item` at a time (one step's cameras)."""
+    (uint8 (N, H, W, 3)), fed `frames_per_item` at a time (one step's cameras).
+
+    The overflow fix is on for every layer (7-bit weights): without VNNI (AVX-512 or AVX2 alone)
+    the CPU's u8 x s8 multiply-adds saturate in int16 otherwise, and the lowest cosine against torch
+    fp32 falls below the gate (0.994 against 0.9994 with the fix, docs/performance.md). With the fix
+    the same graph is exact enough on every CPU class, so a calibration moved between machines holds."""
     import nncf
+    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
 
     nncf.set_log_level(logging.ERROR)
     items = [frames[k:k + frames_per_item] for k in range(0, len(frames), frames_per_item)]
     with contextlib.redirect_stdout(io.StringIO()):  # NNCF draws progress bars on stdout, which is the user's
         return nncf.quantize(model, nncf.Dataset(items), model_type=nncf.ModelType.TRANSFORMER,
-                             subset_size=len(items))
+                             subset_size=len(items),
+                             advanced_parameters=AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE))
 
 
 def save_ir(model, dest: Path, info: dict) -> Path:
@@ -189,7 +196,8 @@ def calibrate_int8(cache: TowerCache, encoder: ClipEncoder, image_size: tuple[in
     model = ov.Core().read_model(ensure_fp32_ir(cache, encoder, image_size))
     quantized = quantize_tower(model, frames, frames_per_item)
     path = save_ir(quantized, cache.ir_dir("int8"), {
-        "precision": "int8", "nncf": nncf.__version__, "calibration_frames": len(frames), "source": source,
+        "precision": "int8", "nncf": nncf.__version__, "overflow_fix": "enable", "calibration_frames": len(frames),
+        "source": source,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     log.info("int8 tower calibrated on %d frames in %.1f s: %s", len(frames), time.perf_counter() - t0, path)
     return path

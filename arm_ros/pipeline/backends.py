@@ -7,10 +7,12 @@
 `select_encoder` picks one for a model and its checkpoint, as a `StepEncoder` (`TorchEncoder` or
 `OpenVinoEncoder`): what the Engine encodes with, and what its features depend on (`id`).
 
-`auto` reads the CPU's flags (/proc/cpuinfo): on openvino bf16 where AMX-BF16 is present, int8
-where only VNNI is (avx512_vnni, avx_vnni), fp32 otherwise; on torch bf16 wherever the CPU
-computes bf16 natively (amx_bf16, avx512_bf16), else fp32; on CUDA bf16 where the GPU has it, else
-fp16. What it picked, and why, is logged and kept in the encoder's `notes`.
+`auto` reads the CPU's flags (core.cpu): on openvino bf16 where AMX-BF16 is present, int8
+everywhere else (with VNNI natively; without it, AVX-512 or AVX2 alone, int8 still beats fp32,
+and its overflow-safe calibration passes the gate: docs/performance.md); on torch bf16 wherever
+the CPU computes bf16 natively (amx_bf16, avx512_bf16), else fp32; on CUDA bf16 where the GPU has
+it, else fp16. What it picked, and why, is logged and kept in the encoder's `notes`; so is a
+warning where bf16 is asked for on a CPU that only emulates it.
 
 Equivalence gate (openvino): on load the backend encodes a fixed set of steps and compares them
 with torch fp32. The lowest cosine over the frames must be >= 0.995, and the tri-state argmax of
@@ -42,6 +44,7 @@ import numpy as np
 import torch
 
 from arm_ros.core.atomic import atomic_path
+from arm_ros.core.cpu import NATIVE_BF16, VNNI, cpu_class, cpu_info
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import Preset
 from arm_ros.core.sampling import Sampling
@@ -57,9 +60,6 @@ log = logging.getLogger("arm_ros.backends")
 
 BACKENDS = ("torch", "openvino")
 PRECISIONS = ("fp32", "bf16", "fp16", "int8", "auto")
-FLAGS = ("amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni")  # what the benchmarks print
-NATIVE_BF16 = frozenset({"amx_bf16", "avx512_bf16"})
-VNNI = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 GATE_MIN_COSINE = 0.995
 GATE_MAX_ARGMAX = 0.01
 GATE_WINDOWS = 256
@@ -90,22 +90,6 @@ class UserSteps:
 Calibration = Callable[[ModelConfig], UserSteps]  # reads the user's steps only when they are needed
 
 
-def cpu_info(path: str | Path = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
-    """(model name, flags) of the first CPU listed; ("unknown", no flags) where the file is missing."""
-    name, flags = "unknown", frozenset()
-    try:
-        text = Path(path).read_text()
-    except OSError:
-        return name, flags
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "model name" and name == "unknown":
-            name = value.strip()
-        elif key.strip() == "flags" and not flags:
-            flags = frozenset(value.split())
-    return name, flags
-
-
 def auto_precision(backend: str, device: str, flags: frozenset[str]) -> tuple[str, str]:
     """The fastest precision that is exact enough on this machine, and why (see the module docstring)."""
     if device == "cuda":
@@ -115,10 +99,18 @@ def auto_precision(backend: str, device: str, flags: frozenset[str]) -> tuple[st
             return "bf16", "the CPU has AMX-BF16"
         if flags & VNNI:
             return "int8", f"the CPU has {'/'.join(sorted(flags & VNNI))} and no AMX-BF16"
-        return "fp32", "the CPU has neither AMX-BF16 nor VNNI"
+        return "int8", f"a {cpu_class(flags)} CPU without VNNI runs int8 (overflow-safe) faster than fp32"
     if flags & NATIVE_BF16:
         return "bf16", f"the CPU has {'/'.join(sorted(flags & NATIVE_BF16))}"
     return "fp32", "the CPU has no native bf16"
+
+
+def emulation_warning(precision: str, device: str, flags: frozenset[str]) -> str:
+    """A warning where `precision` is bf16 on a CPU that only emulates it (many times slower than fp32)."""
+    if precision != "bf16" or device != "cpu" or flags & NATIVE_BF16:
+        return ""
+    return (f"precision bf16: this {cpu_class(flags)} CPU has no native bf16 (AMX-BF16 or AVX512-BF16), so bf16 runs "
+            "emulated, many times slower than fp32; --precision auto picks the fastest precision it runs natively")
 
 
 def resolve_precision(precision: str, backend: str, device: str) -> tuple[str, str]:
@@ -129,11 +121,14 @@ def resolve_precision(precision: str, backend: str, device: str) -> tuple[str, s
         raise ArmError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if backend == "openvino" and device != "cpu":
         raise ArmError(f"the openvino backend runs on the CPU; for --device {device} use --encoder-backend torch")
-    note = ""
+    note, flags = "", cpu_info()[1]
     if precision == "auto":
-        precision, why = auto_precision(backend, device, cpu_info()[1])
+        precision, why = auto_precision(backend, device, flags)
         note = f"precision auto -> {precision} on {backend} ({why})"
         log.info("%s", note)
+    elif warning := emulation_warning(precision, device, flags):
+        note = warning
+        log.warning("%s", note)
     if precision == "int8" and backend != "openvino":
         raise ArmError("int8 runs on the openvino backend (--encoder-backend openvino)")
     if precision == "fp16" and device != "cuda":
