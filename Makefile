@@ -36,7 +36,7 @@ $(VENV)/.pkg-stamp: $(VENV)/.msgs-stamp setup.py package.xml
 demo: venv
 	$(VENV)/bin/arm annotate bags/ --preset trossen_aloha --out out/demo
 
-# The browser test (test/test_label_ui.py) drives Debian's chromium + chromium-driver: installed when missing
+# The browser test (test/labeler/test_label_ui.py) drives Debian's chromium + chromium-driver: installed when missing
 # (as root, as in CI; otherwise say how, and the test skips unless CI=true).
 browser:
 	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \

@@ -59,3 +59,12 @@ def pytest_report_header(config) -> str:  # noqa: ANN001 - pytest's Config
     name, flags = cpu_info()
     cap = os.environ.get("ONEDNN_MAX_CPU_ISA")
     return f"cpu: {name}, class {cpu_class(flags)}" + (f" (ONEDNN_MAX_CPU_ISA={cap})" if cap else "")
+
+
+def pytest_collection_modifyitems(config, items) -> None:  # noqa: ANN001 - pytest's hook arguments
+    """A test that starts rclpy must carry the `ros` marker, so the fast subset (-m "not ros ...") never
+    waits on DDS discovery; a test that forgets it fails collection instead of slowing the subset."""
+    unmarked = [item.nodeid for item in items if "rclpy_context" in getattr(item, "fixturenames", ())
+                and item.get_closest_marker("ros") is None]
+    if unmarked:
+        raise pytest.UsageError("tests using rclpy_context without @pytest.mark.ros: " + ", ".join(unmarked))

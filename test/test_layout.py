@@ -148,3 +148,12 @@ def test_the_layout_checks_can_fail():
     graph = {"arm_ros.core.a": {"arm_ros.io.b"}, "arm_ros.io.b": {"arm_ros.core.a"}, "arm_ros.cli.c": set()}
     assert circles(graph) == [["arm_ros.core.a", "arm_ros.io.b"]]
     assert RANKS[_room("arm_ros.io.b")] > RANKS[_room("arm_ros.core.a")]
+
+
+def test_tests_mirror_the_package():
+    """Every test module sits in test/<room>/ for the room it covers; only the whole-tree checks stand at the top."""
+    tests = Path(__file__).resolve().parent
+    misplaced = [str(f.relative_to(tests)) for f in tests.rglob("test_*.py")
+                 if f.parent != tests and f.relative_to(tests).parts[0] not in RANKS]
+    top = sorted(f.name for f in tests.glob("test_*.py"))
+    assert not misplaced and top == ["test_docs_commands.py", "test_layout.py"], (misplaced, top)

@@ -1,0 +1,310 @@
+"""reward_node over real DDS: offline equals online (with a CPU hog beside it), any replay of a bag,
+a camera that stops and resumes, bad or missing inputs, and start-up errors."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import spin_until
+
+from arm_ros.core.resources import resolve_model
+from arm_ros.core.sampling import Sampling
+from arm_ros.core.time import NS, stamp_ns
+from arm_ros.pipeline.annotate import AnnotateOptions, annotate
+from arm_ros.pipeline.engine import load_engine
+from arm_ros.testing import load
+from arm_ros.testing.synthetic import SyntheticSpec, write_synthetic
+
+pytestmark = pytest.mark.ros
+
+BAGS = Path(__file__).resolve().parents[2] / "bags"
+
+
+def start_node(*params: str, module: str = "arm_ros.nodes.reward_node") -> subprocess.Popen:
+    args = [sys.executable, "-m", module, "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return proc.stdout.read() if proc.stdout else ""
+
+
+def play(bag: Path) -> None:
+    player = subprocess.run([sys.executable, "-m", "arm_ros.cli", "play", str(bag), "--clock", "--wait", "20"],
+                            capture_output=True, text=True, timeout=120)
+    assert player.returncode == 0, player.stderr
+
+
+@pytest.fixture
+def cpu_hog():
+    """Another process keeping one core busy for the test's length, as camera drivers and a recorder do."""
+    with load.cpu_hog(bound_s=300) as proc:
+        yield proc
+
+
+def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
+    """Every tick equals the offline causal annotation, while frames encoded early (halfway through
+    the latency allowance) are used wherever they were still the tick's frames."""
+    from arm_ros_msgs.msg import ArmReward
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    bag = BAGS / "episode_0901_drop"
+    listener = rclpy_context.create_node("test_reward_listener")
+    got: list[ArmReward] = []
+    ticks: list[dict[str, str]] = []
+    listener.create_subscription(ArmReward, "/reward_node/reward", got.append, 100)
+    listener.create_subscription(DiagnosticArray, "/diagnostics", lambda d: ticks.extend(
+        {v.key: v.value for v in s.values} for s in d.status if s.name.endswith(": ticks")), 100)
+    # a generous latency allowance: frames stamped at a tick must reach the node by then, even on a busy CI box
+    node = start_node("use_sim_time:=true", "preset:=trossen_aloha", "latency:=0.25")
+    try:
+        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
+        play(bag)
+        spin_until(listener, lambda: len(got) >= 14 and ticks and int(ticks[-1]["ticks"]) >= 14, 10)
+    finally:
+        log = stop(node)
+        listener.destroy_node()
+    assert int(ticks[-1]["early_encoded"]) > 0, ticks[-1]
+    engine = load_engine(resolve_model(None))
+    (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
+                             AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",
+                             sampling=Sampling(rate_hz=engine.cfg.rate_hz, latency_s=0.25))
+    online = {stamp_ns(m.header.stamp): m for m in got}
+    assert len(got) == len(online) == int(offline.valid.sum()) == 14, log
+    assert set(online) == set(offline.newest_ns.tolist()), (sorted(online), offline.newest_ns, log)
+    for t in range(len(offline.tick_ns)):
+        msg = online[int(offline.newest_ns[t])]
+        assert msg.advantage == offline.advantage[t]
+        assert abs(msg.completion - offline.completion[t]) < 1e-4
+        assert abs(msg.progress - offline.progress[t]) < 1e-4
+        if t > 0:
+            assert np.allclose(msg.advantage_probs, offline.probs[t], atol=1e-4)
+
+
+def test_compressed_bag_played_twice_with_only_sim_time(rclpy_context, tmp_path, agilex):
+    """The default preset on a bag whose cameras are TOPIC/compressed, node started with use_sim_time
+    only: every tick is published, and again when the bag is played a second time."""
+    from arm_ros_msgs.msg import ArmReward
+
+    bag = write_synthetic(tmp_path / "compressed", agilex, SyntheticSpec(duration_s=5.0, encoding="jpeg"))
+    listener = rclpy_context.create_node("test_replay_listener")
+    got: list[ArmReward] = []
+    listener.create_subscription(ArmReward, "/reward_node/reward", got.append, 100)
+    node = start_node("use_sim_time:=true")
+    engine = load_engine(resolve_model(None))
+    (offline,), _ = annotate([bag], tmp_path / "out", engine, agilex, AnnotateOptions(mode="causal", plots=False,
+                             mcap=False), sampling=Sampling(rate_hz=engine.cfg.rate_hz))
+    ticks = offline.tick_ns[offline.valid]
+    try:
+        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
+        for k in (1, 2):
+            play(bag)
+            assert spin_until(listener, lambda k=k: len(got) >= k * len(ticks), 10), f"play {k}: {len(got)} rewards"
+    finally:
+        log = stop(node)
+        listener.destroy_node()
+    assert len(ticks) == 5 and len(got) == 2 * len(ticks), log
+    for k in (0, 1):  # one reward per tick of each play, stamped with its newest input (at most max_age old)
+        stamps = np.array([stamp_ns(m.header.stamp) for m in got[k * len(ticks):(k + 1) * len(ticks)]])
+        assert ((ticks - stamps >= 0) & (ticks - stamps <= NS // 2)).all(), (k, ticks, stamps)
+    assert [len(m.window_stamps) for m in got[len(ticks):len(ticks) + 2]] == [1, 2], "play 2 is a new episode"
+    assert log.count("(CompressedImage), the transport published") == 3, log
+    assert log.count("clock jumped back") == 1, log
+
+
+class FakeRobot:
+    """Publishes the trossen_aloha topics from this process: cameras (raw rgb8) and joint states."""
+
+    def __init__(self, node, trossen) -> None:
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, JointState
+
+        self.node, self.trossen = node, trossen
+        self.cams = {c: node.create_publisher(Image, trossen.cameras[c], qos_profile_sensor_data)
+                     for c in trossen.cameras}
+        self.arms = [node.create_publisher(JointState, s.topic, qos_profile_sensor_data) for s in trossen.state]
+        self.Image, self.JointState = Image, JointState
+        self.silent: set[str] = set()
+        self.encoding, self.joints, self.nan = "rgb8", 7, False
+        self.sent: dict[str, list[int]] = {c: [] for c in trossen.cameras}  # stamps of the frames published
+
+    def publish_for(self, seconds: float, rate_hz: float = 10.0) -> None:
+        import rclpy
+
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            now = self.node.get_clock().now().to_msg()
+            for cam, pub in self.cams.items():
+                if cam in self.silent:
+                    continue
+                img = self.Image(height=48, width=64, encoding=self.encoding, step=64 * 3)
+                img.header.stamp = now
+                img.data = bytes(np.full(48 * 64 * 3, 90, np.uint8))
+                pub.publish(img)
+                self.sent[cam].append(stamp_ns(now))
+            for src, pub in zip(self.trossen.state, self.arms):
+                js = self.JointState(name=list(src.names[: self.joints]),
+                                     position=[float("nan") if self.nan else 0.1] * self.joints)
+                js.header.stamp = now
+                pub.publish(js)
+            rclpy.spin_once(self.node, timeout_sec=1.0 / rate_hz)
+
+
+@pytest.fixture
+def robot(rclpy_context, trossen):
+    node = rclpy_context.create_node("test_fake_robot")
+    yield FakeRobot(node, trossen)
+    node.destroy_node()
+
+
+def test_bad_and_missing_inputs_skip_ticks_and_recover(robot, rclpy_context):
+    from arm_ros_msgs.msg import ArmReward
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_srvs.srv import Trigger
+
+    rewards: list[ArmReward] = []
+    diags: list[DiagnosticArray] = []
+    robot.node.create_subscription(ArmReward, "/reward_node/reward", rewards.append, 100)
+    robot.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 100)
+    robot.silent = {"left_wrist"}  # a camera that never publishes
+    node = start_node("preset:=trossen_aloha", "rate_hz:=4.0")
+    try:
+        assert spin_until(robot.node, lambda: robot.node.count_subscribers("/follower_left/joint_states") > 0, 60)
+        robot.publish_for(2.0)
+        assert not rewards and node.poll() is None  # no tick can start without every stream
+        robot.silent = set()
+        robot.publish_for(2.5)
+        assert len(rewards) >= 4, "ticks at 4 Hz once every stream publishes"
+
+        def phase(**state) -> tuple[int, str]:
+            n = len(rewards)
+            for k, v in state.items():
+                setattr(robot, k, v)
+            robot.publish_for(2.0)
+            published = len(rewards) - n  # during 2 s of bad input, at 4 Hz
+            robot.encoding, robot.joints, robot.nan, robot.silent = "rgb8", 7, False, set()
+            robot.publish_for(2.5)
+            assert len(rewards) - n - published >= 3, f"node recovers after {state}"
+            return published
+
+        assert phase(silent={"high"}) <= 3  # stale once its last frame is older than max_age (0.5 s)
+        stale = [s for d in diags for s in d.status if s.hardware_id == "/cam_high/camera/color/image_rect_raw"
+                 and s.message == "stale"]
+        assert stale, "diagnostics name the stale camera"
+        assert phase(encoding="yuv422") <= 1
+        assert phase(joints=6) <= 1
+        assert phase(nan=True) <= 1
+        assert node.poll() is None, "the node survived every bad input"
+
+        client = robot.node.create_client(Trigger, "/reward_node/reset")
+        assert client.wait_for_service(timeout_sec=10)
+        future = client.call_async(Trigger.Request())
+        assert spin_until(robot.node, future.done, 10) and future.result().success
+        n = len(rewards)
+        robot.publish_for(1.5)
+        windows = [len(r.window_stamps) for r in rewards[n:]]
+        assert 1 in windows[:3] and windows[-1] > 1, windows  # the window restarted with the new episode
+    finally:
+        log = stop(node)
+    for expected in ("stale", "unsupported Image encoding 'yuv422'", "joints ['gripper'] missing",
+                     "non-finite joint positions", "is back", "progress reset"):
+        assert expected in log, f"{expected!r} not logged:\n{log}"
+    ticks_status = [s for d in diags for s in d.status if s.name.endswith(": ticks")]
+    assert ticks_status and int(next(v.value for v in ticks_status[-1].values if v.key == "skipped")) >= 4
+
+
+def test_camera_that_stops_for_3_s_skips_ticks_then_starts_a_new_window(robot):
+    from arm_ros_msgs.msg import ArmReward
+
+    rewards: list[ArmReward] = []
+    robot.node.create_subscription(ArmReward, "/reward_node/reward", rewards.append, 100)
+    node = start_node("preset:=trossen_aloha", "rate_hz:=2.0")
+    try:
+        assert spin_until(robot.node, lambda: robot.node.count_subscribers("/follower_left/joint_states") > 0, 60)
+        robot.publish_for(3.5)
+        robot.silent = {"high"}
+        robot.publish_for(3.0)
+        robot.silent = set()
+        n_stopped = len(robot.sent["high"])
+        robot.publish_for(2.5)
+    finally:
+        log = stop(node)
+    last, back = robot.sent["high"][n_stopped - 1], robot.sent["high"][n_stopped]
+    stamps = [stamp_ns(r.header.stamp) for r in rewards]
+    assert not [s for s in stamps if last + NS // 2 < s < back], "nothing published with a stale frame"
+    before = [r for r, s in zip(rewards, stamps, strict=True) if s <= last]
+    after = [r for r, s in zip(rewards, stamps, strict=True) if s >= back]
+    assert len(before) >= 4 and len(after) >= 3, (len(before), len(after), log)
+    assert max(len(r.window_stamps) for r in before) == 5
+    assert [len(r.window_stamps) for r in after[:3]] == [1, 2, 3], (  # the first tick after the gap starts a window
+        [(round((s - back) / NS, 3), len(r.window_stamps)) for r, s in zip(rewards, stamps, strict=True) if s >= back],
+        log)
+    topic = "/cam_high/camera/color/image_rect_raw"
+    assert log.count(f"{topic} stale") == 1 and log.count("skipping ticks until it recovers") == 1, log
+    assert log.count(f"{topic} is back") == 1, log
+
+
+def test_a_node_slower_than_its_rate_skips_ahead_instead_of_lagging(robot):
+    """At 1 kHz a tick's compute takes longer than the period on any CPU: the node passes over due ticks
+    and says so in /diagnostics, and what it publishes stays current (a queue would lag by seconds)."""
+    from arm_ros_msgs.msg import ArmReward
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    lags: list[float] = []
+    ticks: list[dict[str, str]] = []
+    robot.node.create_subscription(ArmReward, "/reward_node/reward", lambda m: lags.append(
+        (robot.node.get_clock().now().nanoseconds - stamp_ns(m.header.stamp)) / NS), 100)
+    robot.node.create_subscription(DiagnosticArray, "/diagnostics", lambda d: ticks.extend(
+        {v.key: v.value for v in s.values} for s in d.status if s.name.endswith(": ticks")), 100)
+    node = start_node("preset:=trossen_aloha", "rate_hz:=1000.0")
+    try:
+        assert spin_until(robot.node, lambda: robot.node.count_subscribers("/follower_left/joint_states") > 0, 60)
+        robot.publish_for(3.0, rate_hz=20.0)
+    finally:
+        log = stop(node)
+    assert len(lags) >= 10, log
+    last = ticks[-1]
+    assert int(last["behind"]) > 0 and int(last["overruns"]) > 0, last
+    assert max(lags[-10:]) < 1.0 and float(last["worst_tick_latency_s"]) < 1.0, (lags[-10:], last)
+    assert "due ticks skipped to stay current" in log, log
+
+
+def test_help_and_a_parameter_out_of_range():
+    help_ = subprocess.run([sys.executable, "-m", "arm_ros.nodes.reward_node", "--help"], capture_output=True,
+                           text=True, timeout=60)
+    assert help_.returncode == 0 and "camera_queue_depth (integer [1, 10000], default 10)" in help_.stdout
+    bad = subprocess.run([sys.executable, "-m", "arm_ros.nodes.reward_node", "--ros-args", "-p", "threads:=-2"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip().splitlines()[-1].startswith("reward_node: cannot start:") and "threads" in bad.stderr
+
+
+def test_model_that_fails_to_load_stops_with_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "arm_ros.nodes.reward_node", "--ros-args",
+                           "-p", f"model_path:={tmp_path}"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines()[-1].startswith("reward_node: cannot start:")
+    assert "not an arm_ros checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_params_file_lists_every_parameter_with_its_default():
+    import yaml
+
+    from arm_ros.core.resources import config_path
+    from arm_ros.nodes.reward_node import PARAMS
+
+    values = yaml.safe_load(config_path("reward_node.yaml").read_text())["reward_node"]["ros__parameters"]
+    assert values == {p.name: p.default for p in PARAMS}
+    assert all(type(values[p.name]) is type(p.default) for p in PARAMS)  # 0.0, not 0: ROS types are strict

@@ -1,0 +1,231 @@
+"""`arm train` on the sample bags: tri-state labels alone, pseudo-labels from `arm annotate
+--emit-labels`, chunked windows, frozen CLIP features encoded once, and a run that writes no
+checkpoint failing loudly."""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from arm_ros.cli import main
+from arm_ros.core.labels import labels_path, load_labels, write_labels
+from arm_ros.core.progress import accumulate
+from arm_ros.model.checkpoint import load_config
+from arm_ros.model.encoders import ClipEncoder
+from arm_ros.pipeline.cache import EpisodeSteps
+from arm_ros.testing.clip_random import save_random_clip
+from arm_ros.training.dataset import Episode, LabelOptions, load_episodes
+from arm_ros.training.train import TrainConfig, chunk_tensors, chunks_of, unfold
+
+BAGS = Path(__file__).resolve().parents[2] / "bags"
+NAMES = ("episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall")
+TINY = ["--preset", "trossen_aloha", "--d-model", "32", "--layers", "1", "--heads", "2", "--image-size", "32", "24",
+        "--epochs", "1", "--batch-size", "8", "--chunk", "8", "--threads", "2"]
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    """The sample bags without their truth files, and a person's labels for them in a folder:
+    the sim's tri-state and success, no progress."""
+    root = tmp_path_factory.mktemp("train")
+    for name in NAMES:
+        shutil.copytree(BAGS / name, root / "bags" / name)
+        truth = load_labels(labels_path(BAGS / name))
+        write_labels(root / "human" / f"{name}.labels.json", name, truth.tick_ns, truth.labels.tolist(),
+                     truth.success, "human")
+    return root
+
+
+def test_trains_on_tri_state_labels_alone(bags, tmp_path, capsys):
+    out = tmp_path / "model"
+    assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(out),
+                 "--cache", str(tmp_path / "cache"), *TINY]) == 0
+    captured = capsys.readouterr()
+    assert captured.out.strip() == f"checkpoint: {out}"
+    assert "labels: 3 human" in captured.err and "optimizer steps in" in captured.err
+    cfg, meta = load_config(out)
+    labels = {n: load_labels(bags / "human" / f"{n}.labels.json").labels for n in NAMES}
+    # the reference step count is the mean number of progressive seconds of the successful episodes
+    assert cfg.ref_progress_steps == pytest.approx(np.mean([(labels[n] == 1).sum() for n in NAMES[::2]]))
+    # no progress in the labels: the regress fraction that makes the regrasp end where the stall does
+    rho = cfg.regress_fraction
+    assert 0 < rho < 1 and cfg.anchor_hold == 2
+    probs = np.eye(3)[labels["episode_0900_regrasp"] + 1]
+    assert accumulate(probs, rho, "argmax")[-1] == pytest.approx((labels["episode_0902_stall"] == 1).sum(), abs=1e-4)
+    assert meta["history"][0]["train_loss"] > 0
+
+
+def test_pseudo_labels_from_annotate_train_and_count_less(bags, tmp_path, capsys):
+    ann = tmp_path / "ann"
+    assert main(["annotate", str(bags / "bags"), "--preset", "trossen_aloha", "--out", str(ann), "--emit-labels",
+                 "--label-confidence", "0.8", "--no-plots", "--no-mcap", "--cache", str(tmp_path / "cache")]) == 0
+    capsys.readouterr()
+    pseudo = load_labels(ann / "labels" / "episode_0900_regrasp.labels.json")
+    assert pseudo.source == "pseudo" and pseudo.confidence is not None
+    assert pseudo.success and pseudo.completion[-1] == 1 and pseudo.completion[0] == 0
+    confident = np.nan_to_num(pseudo.confidence) >= 0.8
+    assert ((pseudo.labels != -2) == confident).all()  # below the threshold: unlabelled
+    # human labels for one episode, pseudo-labels for the other two: the person's win for theirs
+    shutil.copy(bags / "human" / "episode_0901_drop.labels.json", bags / "bags")
+    try:
+        episodes = load_episodes([bags / "bags"], _preset(), (32, 24), tmp_path / "cache",
+                                 labels=LabelOptions([ann / "labels"], pseudo_weight=0.25))
+        assert [(e.labels.source, e.weight) for e in episodes] == [("pseudo", 0.25), ("human", 1.0), ("pseudo", 0.25)]
+        assert main(["train", str(bags / "bags"), "--labels", str(ann / "labels"), "--out", str(tmp_path / "m"),
+                     "--pseudo-confidence", "0.9", "--pseudo-regress-confidence", "0.8",
+                     "--cache", str(tmp_path / "cache"), *TINY]) == 0
+        assert "labels: 1 human, 2 pseudo" in capsys.readouterr().err
+    finally:
+        (bags / "bags" / "episode_0901_drop.labels.json").unlink()
+
+
+def _preset():
+    from arm_ros.core.presets import load_preset
+
+    return load_preset("trossen_aloha")
+
+
+def _episode(valid: list[bool], tmp_path: Path, weight: float = 1.0) -> Episode:
+    """An episode whose state at tick i is i, so a window tells where it starts."""
+    n = len(valid)
+    steps = EpisodeSteps("e", np.arange(n, dtype=np.int64), np.array(valid), np.zeros((n, 3, 1, 1, 3), np.uint8),
+                         np.repeat(np.arange(n, dtype=np.float32)[:, None], 14, 1), np.arange(n), np.arange(n), [])
+    labels = load_labels(write_labels(tmp_path / "e.labels.json", "e", range(n),
+                                      [1 if i % 3 else 0 for i in range(n - 1)], True, "human"))
+    return Episode(Path("e"), steps, labels, weight)
+
+
+@pytest.mark.parametrize("offset", [0, 1, 3, 5])
+def test_chunks_hold_every_window_once(offset, tmp_path):
+    valid = [True] * 9 + [False] + [True] * 3 + [False] + [True] * 20
+    e = _episode(valid, tmp_path, 0.5)
+    window, chunk = 4, 9
+    batch = chunk_tensors([e], chunks_of([e], window, chunk, offset), chunk, window)
+    real = batch["weight"].reshape(-1) > 0
+    assert set(batch["weight"].reshape(-1).tolist()) <= {0.0, 0.5}
+    starts = unfold(batch["state"], window)[real][:, 0, 0].long().tolist()
+    assert sorted(starts) == [s for s in range(len(valid) - window + 1) if all(valid[s:s + window])]
+    targets = zip(unfold(batch["interval"], window - 1)[real], unfold(batch["completion"], window)[real])
+    for s, (y_int, y_comp) in zip(starts, targets):  # each window's targets are its own ticks'
+        assert y_int.tolist() == e.interval_target[s:s + window - 1].tolist()
+        assert y_comp.tolist() == e.labels.completion[s:s + window].tolist()
+
+
+def test_frozen_clip_encodes_each_step_once(bags, tmp_path, monkeypatch, capsys):
+    """One epoch over the sample bags calls the encoder once per step; a second run, none."""
+    calls = []
+    original = ClipEncoder.encode
+
+    def counting(self, images):
+        calls.append(len(images))
+        return original(self, images)
+
+    monkeypatch.setattr(ClipEncoder, "encode", counting)
+    clip = save_random_clip(tmp_path / "clip")
+    args = ["train", str(bags / "bags"), "--labels", str(bags / "human"), "--encoder", "clip", "--clip-path",
+            str(clip), "--cache", str(tmp_path / "cache"), *TINY, "--image-size", "32", "32"]
+    assert main([*args, "--out", str(tmp_path / "m1")]) == 0
+    n_steps = sum(len(load_labels(bags / "human" / f"{n}.labels.json").tick_ns) for n in NAMES)
+    assert sum(calls) == n_steps == 63
+    assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 3
+    calls.clear()
+    assert main([*args, "--out", str(tmp_path / "m2"), "--epochs", "2"]) == 0
+    assert sum(calls) == 0  # features come from the engine's cache
+    assert "checkpoint:" in capsys.readouterr().out
+
+
+def test_feature_augmentation_drops_whole_cameras():
+    from arm_ros.training.train import augment_features
+
+    feats = torch.ones(2, 6, 3 * 4)
+    tc = TrainConfig(feature_noise=0.0, camera_dropout=0.5)
+    out = augment_features(feats, 3, tc, torch.Generator().manual_seed(0))
+    blocks = out.reshape(2, 6, 3, 4)
+    assert ((blocks == 0).all(-1) | (blocks == 1).all(-1)).all()  # a camera is kept or dropped as a whole
+    assert 0 < (blocks == 0).all(-1).float().mean() < 1
+
+
+def test_no_checkpoint_means_failure(bags, tmp_path, capsys):
+    out = tmp_path / "m"
+    # diverged training: no epoch has a finite held-out loss
+    rc = main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--val", str(bags / "bags"),
+               "--out", str(out), "--cache", str(tmp_path / "cache"), *TINY, "--lr", "1e30", "--warmup", "1"])
+    captured = capsys.readouterr()
+    assert rc == 1 and "checkpoint:" not in captured.out and "no checkpoint written" in captured.err
+    assert not out.exists()
+    # held-out bags too short for one window: said before training starts
+    short = tmp_path / "short"
+    shutil.copytree(BAGS / "episode_0901_drop", short / "episode_0901_drop")
+    truth = load_labels(labels_path(BAGS / "episode_0901_drop"))
+    write_labels(short / "episode_0901_drop.labels.json", truth.episode, truth.tick_ns, truth.labels.tolist(),
+                 False, "human")
+    rc = main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--val", str(short), "--out", str(out),
+               "--cache", str(tmp_path / "cache"), *TINY, "--window", "20", "--chunk", "24"])
+    assert rc == 2 and "no run of 20 valid ticks in the held-out bags" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--window", "1"], "window must be an integer >= 2"),
+    (["--d-model", "30", "--heads", "4"], "d_model \\(30\\) must be divisible by n_heads \\(4\\)"),
+    (["--chunk", "3"], "chunk \\(3\\) must be at least the window \\(5\\)"),
+])
+def test_bad_settings_fail_in_one_line(bags, tmp_path, capsys, flags, match):
+    rc = main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(tmp_path / "m"),
+               "--cache", str(tmp_path / "cache"), *TINY, *flags])
+    last = capsys.readouterr().err.rstrip("\n").split("\n")[-1]
+    assert rc == 2 and last.startswith("arm: error:") and re.search(match, last)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_cuda_without_a_gpu_is_refused(bags, tmp_path, capsys):
+    assert main(["train", str(bags / "bags"), "--out", str(tmp_path / "m"), "--device", "cuda"]) == 2
+    assert "no CUDA device" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_trains_on_cuda(bags, tmp_path):
+    assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(tmp_path / "m"),
+                 "--cache", str(tmp_path / "cache"), *TINY, "--device", "cuda"]) == 0
+    assert json.loads((tmp_path / "m" / "config.json").read_text())["train"]["device"] == "cuda"
+
+
+def test_regress_fraction_implied_by_recovered_episodes(tmp_path):
+    """Tri-state labels alone: a successful episode that regressed ends where clean ones do."""
+    from arm_ros.training.dataset import dataset_statistics, recovery_regress_fraction
+
+    def episode(labels, success=True):
+        e = _episode([True] * (len(labels) + 1), tmp_path)
+        e.labels.labels, e.labels.success = np.array(labels, np.int8), success
+        return e
+
+    clean = [episode([1, 1, 0, 1, 1, 0]), episode([0, 1, 1, 1, 1])]  # 4 progressive steps each
+    recovered = episode([1, 1, 1, -1, 1, 1, 0])  # 3 (1 - rho) + 2 = 4: rho = 1/3
+    assert recovery_regress_fraction(clean + [recovered]) == pytest.approx(1 / 3, abs=1e-6)
+    assert recovery_regress_fraction(clean + [episode([1, -1, 1], success=False)]) is None  # failures tell nothing
+    assert recovery_regress_fraction([recovered]) is None  # nothing clean to compare with
+    assert dataset_statistics(clean + [recovered])["regress_fraction"] == pytest.approx(1 / 3, abs=1e-6)
+    assert dataset_statistics(clean + [recovered], fraction=0.6)["regress_fraction"] == 0.6
+    assert dataset_statistics(clean)["regress_fraction"] == 0.5  # nothing to go on
+
+
+def test_eval_reports_both_progress_errors_per_episode(tmp_path, capsys):
+    """`arm eval` with the bundled model on the sample bags: MSE against the sim's progress and
+    against the labels' own, success by the final state, and the same per episode in the JSON."""
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(BAGS), "--preset", "trossen_aloha", "--json", str(out), "--cache",
+                 str(tmp_path / "cache")]) == 0
+    table = capsys.readouterr().out
+    assert "progress MSE vs labels' own" in table and "success id. FE (failed)" in table
+    arm = json.loads(out.read_text())["ARM"]
+    assert [e["episode"] for e in arm["per_episode"]] == list(NAMES)
+    assert all(e["predicted_success"] == e["success"] for e in arm["per_episode"])
+    assert arm["success_id_SE"] == arm["success_id_FE"] == 1.0
+    assert 0 < arm["progress_mse_labels"] < 0.05 and 0 < arm["progress_mse"] < 0.05
+    ticks = [len(load_labels(labels_path(BAGS / n)).tick_ns) for n in NAMES]
+    weighted = sum(e["progress_mse"] * n for e, n in zip(arm["per_episode"], ticks)) / sum(ticks)
+    assert weighted == pytest.approx(arm["progress_mse"], rel=1e-5)
