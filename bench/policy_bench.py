@@ -10,7 +10,7 @@ on the same held-out seeds (>= 1000). Prints the table weighting | success % (95
 progress | drops per rollout, writes OUT/results.json and the figure (--figure).
 
     .venv/bin/python bench/policy_bench.py --out /tmp/awbc          # the full run (about an hour on 2 cores)
-    .venv/bin/python bench/policy_bench.py --out /tmp/awbc_small --small   # every step, tiny (test/test_policy_experiment.py)
+    .venv/bin/python bench/policy_bench.py --out /tmp/awbc_small --small   # every step, tiny (test/sim/test_policy_experiment.py)
 """
 from __future__ import annotations
 

@@ -1,6 +1,8 @@
 """From decoded steps to ARM's outputs: the inference engine (MIMO windows) and the encoder interface
-it takes (`encoding`), the causal scorer of the live node and `--mode causal` (`scorer`), the on-disk
+it takes (`encoding`; `backends` picks one: torch or OpenVINO, the precision, the equivalence gate),
+the causal scorer of the live node and `--mode causal` (`scorer`), the on-disk
 step and feature caches, `arm annotate` and its per-frame outputs for policy training (`weights`),
-the annotation result and its ArmReward stream (`annotation`), and the offline replay of the
-intervention rules."""
-__all__ = ["annotate", "annotation", "cache", "encoding", "engine", "replay", "scorer", "weights"]
+the annotation result and its ArmReward stream (`annotation`), annotation on a Ray cluster
+(`distributed`) and the offline replay of the intervention rules."""
+__all__ = ["annotate", "annotation", "backends", "cache", "distributed", "encoding", "engine", "replay", "scorer",
+           "weights"]

@@ -7,9 +7,10 @@
 `select_encoder` picks one for a model and its checkpoint, as a `StepEncoder` (`TorchEncoder` or
 `OpenVinoEncoder`): what the Engine encodes with, and what its features depend on (`id`).
 
-`auto` reads the CPU's flags (core.cpu): on openvino bf16 where AMX-BF16 is present, int8
-everywhere else (with VNNI natively; without it, AVX-512 or AVX2 alone, int8 still beats fp32,
-and its overflow-safe calibration passes the gate: docs/performance.md); on torch bf16 wherever
+`auto` reads the CPU's flags (core.cpu): on openvino bf16 where AMX-BF16 is present, int8 where
+VNNI is, and on AVX-512 without VNNI too (int8 still beats fp32 there, and its overflow-safe
+calibration passes the gate), fp32 on AVX2 alone (where int8 runs slower than fp32; figures in
+docs/benchmarks.md); on torch bf16 wherever
 the CPU computes bf16 natively (amx_bf16, avx512_bf16), else fp32; on CUDA bf16 where the GPU has
 it, else fp16. What it picked, and why, is logged and kept in the encoder's `notes`; so is a
 warning where bf16 is asked for on a CPU that only emulates it.
@@ -99,7 +100,9 @@ def auto_precision(backend: str, device: str, flags: frozenset[str]) -> tuple[st
             return "bf16", "the CPU has AMX-BF16"
         if flags & VNNI:
             return "int8", f"the CPU has {'/'.join(sorted(flags & VNNI))} and no AMX-BF16"
-        return "int8", f"a {cpu_class(flags)} CPU without VNNI runs int8 (overflow-safe) faster than fp32"
+        if "avx512f" in flags:
+            return "int8", "an avx512 CPU without VNNI still runs int8 (overflow-safe) faster than fp32"
+        return "fp32", "an avx2 CPU without VNNI runs int8 slower than fp32"
     if flags & NATIVE_BF16:
         return "bf16", f"the CPU has {'/'.join(sorted(flags & NATIVE_BF16))}"
     return "fp32", "the CPU has no native bf16"
