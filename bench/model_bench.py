@@ -14,11 +14,12 @@ Then, per encoder x backend x precision:
   64 for torch.compile, which pads every batch to 64): images/s, samples/s (one
   sample = one 1 Hz step = 3 camera images) and the fraction of the roofline;
 - end to end: `arm annotate`'s per-bag path (pipeline.cache.read_encoded: seek, JPEG decode and
-  resize in a decode thread overlapping the encoder) plus the MIMO aggregator, on 3 x 65 s bags
+  resize in a decode thread overlapping the encoder) plus the MIMO aggregator, on 2 x 65 s bags
   (3 cameras 640x480 JPEG at 30 Hz), in samples/s and as a fraction of encoder-only.
-Rows in a precision this CPU only emulates (bf16 without AMX-BF16 or AVX512-BF16: tens of times
-slower than fp32) are skipped with a one-line reason, so the bench finishes in bounded time on
-every CPU. `ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` runs it as an AVX2-only CPU
+Each row keeps the best of up to 3 rounds, and a row that has taken a minute is not timed again,
+so the slow rows (torch fp32 on a small CPU) do not stretch the run. Rows in a precision this CPU
+only emulates (bf16 without AMX-BF16 or AVX512-BF16: tens of times slower than fp32) are skipped
+with a one-line reason, so the bench finishes in bounded time on every CPU. `ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` runs it as an AVX2-only CPU
 (torch's and OpenVINO's kernels and the flags read here all follow the cap).
 cnn is the bundled checkpoint; clip is ViT-B/32 with random weights (throughput does not depend on
 them) and a paper-size aggregator (d 512, 8 layers). The baseline is the project's best torch
@@ -26,7 +27,7 @@ path (clip bf16 + torch.compile + freezing where bf16 is native, else fp32); the
 are checked at the end, from this run's figures. On a shared machine the absolute figures are
 noisy; the ratios within one run are what counts. `--markdown` prints the table for docs/.
 
-    .venv/bin/python bench/model_bench.py [--bags 3] [--threads 2] [--no-compile] [--device cuda] [--markdown]
+    .venv/bin/python bench/model_bench.py [--bags 2] [--threads 2] [--no-compile] [--device cuda] [--markdown]
 """
 from __future__ import annotations
 
@@ -227,25 +228,34 @@ def emulated(rows: list[Row], device: str) -> tuple[list[Row], list[str]]:
     return kept, skipped
 
 
-def measure(rows: list[Row], device: str, bags: list[Path], repeats: int) -> dict[Row, dict]:
-    """Every row's engine is built first; then `repeats` rounds time each row in turn (encoder only, then
-    end to end), and each row keeps its best pass: on a shared machine, the passes least disturbed by
-    others, spread over the whole run rather than bunched in one stretch of it."""
+def measure(rows: list[Row], device: str, bags: list[Path], repeats: int, row_budget_s: float
+            ) -> dict[Row, dict]:
+    """Every row's engine is built first; then up to `repeats` rounds time each row in turn (encoder only,
+    then end to end), and each row keeps its best pass: on a shared machine, the passes least disturbed
+    by others, spread over the whole run rather than bunched in one stretch of it. A row that has
+    already taken `row_budget_s` is not timed again (a slow row's noise matters least), so the bench
+    ends in bounded time on a slow CPU."""
     engines = {row: make_engine(row, device, bags) for row in rows}
     images = {size: decoded(bags, size) for size in {tuple(e.cfg.image_size) for e in engines.values()}}
     best: dict[Row, list[float]] = {row: [float("inf"), float("inf")] for row in rows}
+    spent, rounds = dict.fromkeys(rows, 0.0), dict.fromkeys(rows, 0)
     for engine in engines.values():
         engine.encode(images[tuple(engine.cfg.image_size)][:64])  # warm-up (and torch.compile's compilation)
     for _ in range(repeats):
         for row, engine in engines.items():
+            if spent[row] >= row_budget_s:
+                continue
             frames = images[tuple(engine.cfg.image_size)]
-            best[row] = [min(best[row][0], time_encoder(engine, frames)),
-                         min(best[row][1], time_end_to_end(engine, bags))]
+            encoder_s, e2e_s = time_encoder(engine, frames), time_end_to_end(engine, bags)
+            best[row] = [min(best[row][0], encoder_s), min(best[row][1], e2e_s)]
+            spent[row] += encoder_s + e2e_s
+            rounds[row] += 1
+            print(f"  {row.key}: round {rounds[row]}, encoder {encoder_s:.1f} s, end to end {e2e_s:.1f} s", flush=True)
     results = {}
     for row, engine in engines.items():
         n = len(images[tuple(engine.cfg.image_size)])
         results[row] = {"precision": engine.encoder.precision, "images_s": 3 * n / best[row][0],
-                        "samples_s": n / best[row][0], "e2e": n / best[row][1]}
+                        "samples_s": n / best[row][0], "e2e": n / best[row][1], "rounds": rounds[row]}
     return results
 
 
@@ -255,11 +265,12 @@ def table_rows(results: dict[Row, dict], peak: Peak) -> list[list[str]]:
         roofline = f"{r['images_s'] / peak.images_s:.2f}" if row.encoder == "clip" else "-"
         label = row.label if row.precision != "auto" else f"auto -> {r['precision']}"
         rows.append([row.encoder, row.backend, label, f"{r['images_s']:.1f}", f"{r['samples_s']:.1f}", roofline,
-                     f"{r['e2e']:.1f}", f"{r['e2e'] / r['samples_s']:.2f}"])
+                     f"{r['e2e']:.1f}", f"{r['e2e'] / r['samples_s']:.2f}", str(r["rounds"])])
     return rows
 
 
-HEADER = ["encoder", "backend", "precision", "images/s", "samples/s", "roofline", "e2e samples/s", "e2e/encoder"]
+HEADER = ["encoder", "backend", "precision", "images/s", "samples/s", "roofline", "e2e samples/s", "e2e/encoder",
+          "rounds"]
 
 
 def print_table(results: dict[Row, dict], peak: Peak, markdown: bool) -> None:
@@ -269,7 +280,7 @@ def print_table(results: dict[Row, dict], peak: Peak, markdown: bool) -> None:
         for r in rows:
             print("| " + " | ".join(r) + " |")
         return
-    widths = [7, 8, 14, 9, 10, 9, 14, 12]
+    widths = [7, 8, 14, 9, 10, 9, 14, 12, 7]
     print(" ".join(h.ljust(w) if i < 3 else h.rjust(w) for i, (h, w) in enumerate(zip(HEADER, widths))))
     for r in rows:
         print(" ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
@@ -301,11 +312,13 @@ def print_targets(results: dict[Row, dict], peak: Peak) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bags", type=int, default=3)
+    parser.add_argument("--bags", type=int, default=2, help="65 s bags timed end to end (default: 2)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--repeats", type=int, default=3, help="rounds over the rows; each keeps its best (default: 3)")
+    parser.add_argument("--row-budget", type=float, default=60.0, metavar="S",
+                        help="a row that has taken S seconds is not timed again (default: 60)")
     parser.add_argument("--markdown", action="store_true", help="print the table as Markdown (for docs/)")
     parser.add_argument("--only", nargs="+", default=None, metavar="ENCODER:BACKEND:PRECISION",
                         help="rows to run, e.g. clip:openvino:auto clip:torch:bf16+compile (default: all)")
@@ -318,9 +331,9 @@ def main() -> None:
         rows = [r for r in rows if r.key in args.only]
     for line in skipped:
         print(line)
-    print(f"{len(bags)} bags x 66 steps x 3 cameras (640x480 JPEG); {args.threads} threads; best of {args.repeats} "
-          f"rounds; load average {os.getloadavg()[0]:.1f} at the start")
-    results = measure(rows, args.device, bags, args.repeats)
+    print(f"{len(bags)} bags x 66 steps x 3 cameras (640x480 JPEG); {args.threads} threads; best of up to "
+          f"{args.repeats} rounds ({args.row_budget:g} s per row); load average {os.getloadavg()[0]:.1f} at the start")
+    results = measure(rows, args.device, bags, args.repeats, args.row_budget)
     again = measure_peak(args.device)  # the peak, too, is measured when least disturbed
     peak = max(peak, again, key=lambda p: p.tera_ops)
     print(f"peak again after the rows: {again.tera_ops:.3f}; the roofline uses the higher, {peak.tera_ops:.3f} "

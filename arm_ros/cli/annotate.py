@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
     an.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
-    an.add_argument("--progress-mode", choices=progress.MODES, default="expected")
+    an.add_argument("--progress-mode", choices=progress.MODES, default=progress.ScorerSettings.progress_mode)
     an.add_argument("--fragment", action="store_true",
                     help="bags are DAgger fragments that start mid-task, at their .fragment.json's progress_before")
     an.add_argument("--horizon", type=int, default=WeightOptions.horizon,
@@ -71,12 +71,11 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
-    from arm_ros.pipeline.scorer import ScorerSettings
 
     engine, preset, sampling = setup_inference(args)
     weights = WeightOptions(horizon=args.horizon, rule=args.rule, kappa=args.kappa, fps=args.fps,
                             stats_from=args.stats_from, dataset_episodes=args.dataset_episodes)
-    opts = AnnotateOptions(mode=args.mode, scoring=ScorerSettings(args.progress_mode), weights=weights,
+    opts = AnnotateOptions(mode=args.mode, scoring=progress.ScorerSettings(args.progress_mode), weights=weights,
                            fragment=args.fragment,
                            emit_labels=args.label_confidence if args.emit_labels else None,
                            plots=not args.no_plots, mcap=not args.no_mcap)

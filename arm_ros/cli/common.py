@@ -9,6 +9,7 @@ from pathlib import Path
 from arm_ros.core.presets import DEFAULT_PRESET, Preset, load_preset
 from arm_ros.core.resources import user_cache_dir
 from arm_ros.core.sampling import STAMP_SOURCES, Sampling
+from arm_ros.pipeline.encoding import BACKENDS, PRECISIONS
 
 
 def naming(path: str | Path, error: object) -> str:
@@ -50,10 +51,10 @@ def add_cache_args(p: argparse.ArgumentParser) -> None:
 def add_runtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="checkpoint (default: the bundled model)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--precision", choices=("fp32", "bf16", "fp16", "int8", "auto"), default="fp32",
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="fp32 (the reference), bf16, fp16 (cuda), int8 (openvino), or auto: the fastest this "
                         "machine runs exactly enough, logged and recorded in model_id (default: fp32)")
-    p.add_argument("--encoder-backend", choices=("torch", "openvino"), default="torch",
+    p.add_argument("--encoder-backend", choices=BACKENDS, default="torch",
                    help="run a clip encoder's vision tower on torch or on OpenVINO (CPU; checked against torch "
                         "fp32 on load, falling back precision by precision; default: torch)")
     p.add_argument("--clip-path", default=None, help="override the checkpoint's CLIP path")

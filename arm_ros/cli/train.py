@@ -17,6 +17,7 @@ from arm_ros.cli.common import (
 from arm_ros.core import progress
 from arm_ros.core.errors import ArmError
 from arm_ros.model.config import ENCODERS, ModelConfig
+from arm_ros.training.config import DEFAULT_RECIPE, RECIPES, LabelOptions, TrainConfig
 
 RECIPE_FLAGS = {"d_model": "--d-model", "n_layers": "--layers", "n_heads": "--heads", "epochs": "--epochs",
                 "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
@@ -36,12 +37,14 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm train data/sim_train --val data/sim_eval --out /tmp/m --epochs 2 --device cuda""")
     tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
     add_label_args(tr)
-    tr.add_argument("--pseudo-weight", type=float, default=0.5,
-                    help="loss weight of pseudo-labelled episodes against a person's (default: 0.5)")
-    tr.add_argument("--pseudo-confidence", type=float, default=0.0, metavar="P",
+    tr.add_argument("--pseudo-weight", type=float, default=LabelOptions.pseudo_weight,
+                    help=f"loss weight of pseudo-labelled episodes against a person's (default: "
+                         f"{LabelOptions.pseudo_weight})")
+    tr.add_argument("--pseudo-confidence", type=float, default=LabelOptions.pseudo_confidence, metavar="P",
                     help="also drop pseudo-labels whose stored probability is below P (default: keep what "
                          "arm annotate --label-confidence kept)")
-    tr.add_argument("--pseudo-regress-confidence", type=float, default=None, metavar="P",
+    tr.add_argument("--pseudo-regress-confidence", type=float, default=LabelOptions.pseudo_regress_confidence,
+                    metavar="P",
                     help="keep regressive pseudo-labels from this probability on, a lower bar than "
                          "--pseudo-confidence for the rare class (annotate with --label-confidence <= P; "
                          "default: --pseudo-confidence)")
@@ -50,10 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="hold out the last FRACTION of the training bags (by name) when --val is not given")
     tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
     add_sampling_args(tr, rate_default=1.0)
-    tr.add_argument("--recipe", choices=("cold-start", "paper"), default="cold-start",
+    tr.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT_RECIPE,
                     help="defaults for the flags below marked (recipe): cold-start (tens of episodes; d 128, "
                          "4 layers, 4 heads, 30 epochs, batch 32, lr 3e-4, 100 warm-up steps) or paper (d 512, "
-                         "8 layers, 8 heads, 2 epochs, batch 64, lr 5e-5, 1000 warm-up) (default: cold-start)")
+                         f"8 layers, 8 heads, 2 epochs, batch 64, lr 5e-5, 1000 warm-up) (default: {DEFAULT_RECIPE})")
     tr.add_argument("--encoder", choices=ENCODERS, default=ModelConfig.encoder)
     tr.add_argument("--clip-path", default="", help="local CLIP ViT-B/32 (Hugging Face directory) for --encoder clip")
     tr.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
@@ -79,16 +82,19 @@ def add_optimiser_args(tr: argparse.ArgumentParser) -> None:
     tr.add_argument("--epochs", type=int, default=None, help="(recipe)")
     tr.add_argument("--batch-size", type=int, default=None, help="windows per optimizer step (recipe)")
     tr.add_argument("--lr", type=float, default=None, help="AdamW learning rate (recipe)")
-    tr.add_argument("--weight-decay", type=float, default=1e-3, help="(paper: 1e-3)")
+    tr.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay, help="(paper: 1e-3)")
     tr.add_argument("--warmup", type=int, default=None, help="warm-up steps, capped at 10%% of training (recipe)")
-    tr.add_argument("--chunk", type=int, default=12, help="ticks encoded together per chunk of windows (default: 12)")
+    tr.add_argument("--chunk", type=int, default=TrainConfig.chunk,
+                    help=f"ticks encoded together per chunk of windows (default: {TrainConfig.chunk})")
     tr.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     tr.add_argument("--bf16", action="store_true", help="bf16 autocast (faster on CPUs with AMX and on GPUs)")
     tr.add_argument("--no-augment", action="store_true", help="no image (or frozen-feature) augmentation")
-    tr.add_argument("--feature-noise", type=float, default=0.01, help="frozen features: Gaussian noise (default: 0.01)")
-    tr.add_argument("--camera-dropout", type=float, default=0.1,
-                    help="frozen features: probability of zeroing a camera's feature per step (default: 0.1)")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--feature-noise", type=float, default=TrainConfig.feature_noise,
+                    help=f"frozen features: Gaussian noise (default: {TrainConfig.feature_noise})")
+    tr.add_argument("--camera-dropout", type=float, default=TrainConfig.camera_dropout,
+                    help=f"frozen features: probability of zeroing a camera's feature per step (default: "
+                         f"{TrainConfig.camera_dropout})")
+    tr.add_argument("--seed", type=int, default=TrainConfig.seed)
 
 
 def register_eval(sub: argparse._SubParsersAction) -> None:
@@ -99,10 +105,12 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     add_label_args(ev)
     ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
     ev.add_argument("--json", type=Path, default=None, help="also write the metrics here")
-    ev.add_argument("--mode", choices=progress.MODES, default="expected",
-                    help="accumulate expected increments or argmax classes (default: expected)")
-    ev.add_argument("--completion-threshold", type=float, default=0.5,
-                    help="completion probability that counts as complete (default: 0.5)")
+    ev.add_argument("--mode", choices=progress.MODES, default=progress.ScorerSettings.progress_mode,
+                    help=f"accumulate expected increments or argmax classes (default: "
+                         f"{progress.ScorerSettings.progress_mode})")
+    ev.add_argument("--completion-threshold", type=float, default=progress.ScorerSettings.completion_threshold,
+                    help=f"completion probability that counts as complete (default: "
+                         f"{progress.ScorerSettings.completion_threshold})")
     add_sampling_args(ev)
     add_runtime_args(ev)
     ev.set_defaults(handler=cmd_eval)
@@ -110,8 +118,6 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
 
 def recipe_values(args: argparse.Namespace) -> dict:
     """The recipe's values, overridden by any of its flags given on the command line."""
-    from arm_ros.training.train import RECIPES
-
     values = dict(RECIPES[args.recipe])
     for key in values:
         given = getattr(args, RECIPE_FLAGS[key].lstrip("-").replace("-", "_"))
@@ -132,8 +138,6 @@ def model_config(args: argparse.Namespace, preset, recipe: dict):
 def train_config(args: argparse.Namespace, recipe: dict):
     import torch
 
-    from arm_ros.training.train import TrainConfig
-
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ArmError(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
     return TrainConfig(epochs=recipe["epochs"], batch_size=recipe["batch_size"], lr=recipe["lr"],
@@ -152,7 +156,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     from arm_ros.core.presets import load_preset
-    from arm_ros.training.dataset import LabelOptions, label_summary, load_episodes
+    from arm_ros.training.dataset import label_summary, load_episodes
     from arm_ros.training.train import train
 
     if args.threads:
@@ -187,14 +191,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from arm_ros.pipeline.scorer import ScorerSettings
-    from arm_ros.training.dataset import LabelOptions, load_episodes
+    from arm_ros.training.dataset import load_episodes
     from arm_ros.training.evaluate import metrics, predict
 
     engine, preset, sampling = setup_inference(args)
     episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, sampling=sampling,
                              labels=LabelOptions(args.labels))
-    preds, rate = predict(engine, episodes, ScorerSettings(args.mode, args.completion_threshold), args.cache)
+    preds, rate = predict(engine, episodes, progress.ScorerSettings(args.mode, args.completion_threshold), args.cache)
     results = {"ARM": {**metrics(episodes, preds, engine.cfg), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
         from arm_ros.training.stage_baseline import load_stage_engine, predict_stage

@@ -29,9 +29,32 @@ final state.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from arm_ros.core.errors import ArmError
+
 MODES = ("expected", "argmax")
+
+
+@dataclass(frozen=True)
+class ScorerSettings:
+    """How the causal scorer (pipeline.scorer) turns its outputs into running progress, beside what the
+    checkpoint gives (the window, the reference step count, the regress fraction, the anchor hold):
+    `AnnotateOptions.scoring`, the node's parameters of the same names and `arm eval`'s flags all take
+    it, so the paths cannot drift apart. Here, without torch, so the command line reads its defaults."""
+
+    progress_mode: str = "expected"  # accumulate expected increments or argmax classes (core.progress.MODES)
+    completion_threshold: float = 0.5  # completion probability that counts as complete (the progress anchor)
+
+    def __post_init__(self) -> None:
+        if self.progress_mode not in MODES:
+            raise ArmError(f"progress mode must be one of {MODES}, got {self.progress_mode!r}")
+        if not 0.0 <= self.completion_threshold <= 1.0:
+            raise ArmError(f"completion threshold must be in [0, 1], got {self.completion_threshold}")
+
+
 HOLD_TICKS = 2  # consecutive confident ticks that anchor progress at 1
 STAGNANT = (0.0, 1.0, 0.0)
 

@@ -57,7 +57,8 @@ from arm_ros.nodes.params import Param, declare, help_text
 from arm_ros.nodes.spin import spin_node
 from arm_ros.nodes.transport import CameraTransports, check_transport
 from arm_ros.pipeline.engine import Engine, load_engine
-from arm_ros.pipeline.scorer import CausalScorer, ScorerSettings
+from arm_ros.core.progress import ScorerSettings
+from arm_ros.pipeline.scorer import CausalScorer
 
 CHECK_PERIOD_S = 0.01  # the worker looks at the clock at least this often (clock jumps, the first anchor)
 DISCOVERY_PERIOD_S = 1.0  # how often undecided camera transports are looked up in the ROS graph

@@ -45,7 +45,8 @@ from arm_ros.io.tables import write_table
 from arm_ros.pipeline.annotation import EpisodeAnnotation, write_reward_mcap
 from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, steps_key
 from arm_ros.pipeline.engine import Engine, window_starts
-from arm_ros.pipeline.scorer import CausalScorer, ScorerSettings
+from arm_ros.core.progress import ScorerSettings
+from arm_ros.pipeline.scorer import CausalScorer
 from arm_ros.pipeline.weights import FrameSource, WeightOptions, write_frame_outputs
 
 log = logging.getLogger("arm_ros.annotate")

@@ -55,12 +55,10 @@ from arm_ros.model.config import ModelConfig
 from arm_ros.model.network import ArmModel
 from arm_ros.model.openvino import OpenVinoTower, TowerCache, TowerRun, calibrate_int8, ensure_fp32_ir, ov_version
 from arm_ros.pipeline.cache import read_steps
-from arm_ros.pipeline.encoding import ENCODE_BATCH, StepEncoder, StepEncoding
+from arm_ros.pipeline.encoding import BACKENDS, ENCODE_BATCH, PRECISIONS, StepEncoder, StepEncoding
 
 log = logging.getLogger("arm_ros.backends")
 
-BACKENDS = ("torch", "openvino")
-PRECISIONS = ("fp32", "bf16", "fp16", "int8", "auto")
 GATE_MIN_COSINE = 0.995
 GATE_MAX_ARGMAX = 0.01
 GATE_WINDOWS = 256

@@ -13,6 +13,8 @@ if TYPE_CHECKING:
     import torch
 
 ENCODE_BATCH = 64  # steps per encoder call (a compiled torch encoder pads every batch to it)
+BACKENDS = ("torch", "openvino")
+PRECISIONS = ("fp32", "bf16", "fp16", "int8", "auto")  # what --precision takes (pipeline.backends resolves auto)
 
 
 class ChunkRun(Protocol):
@@ -50,7 +52,7 @@ class StepEncoder(Protocol):
     (pipeline.backends.select_encoder picks one)."""
 
     id: str  # backends.features_id: the encoder's weights and how they are computed (the features cache's key)
-    backend: str  # one of backends.BACKENDS
+    backend: str  # one of BACKENDS
     precision: str  # the one in use, after auto and the gate's fallbacks
     device: torch.device  # where the features are computed
     notes: list[str]  # what auto picked, what the equivalence gate refused

@@ -14,25 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arm_ros.core.errors import ArmError
-from arm_ros.core.progress import MODES, RunningProgress
+from arm_ros.core.progress import RunningProgress, ScorerSettings
 from arm_ros.pipeline.engine import Engine
-
-
-@dataclass(frozen=True)
-class ScorerSettings:
-    """What decides a scorer's outputs beside the checkpoint (which gives the window, the reference
-    step count, the regress fraction and the anchor hold): `AnnotateOptions.scoring` and the node's
-    parameters of the same names, so the two paths cannot drift apart."""
-
-    progress_mode: str = "expected"  # accumulate expected increments or argmax classes (core.progress.MODES)
-    completion_threshold: float = 0.5  # completion probability that counts as complete (the progress anchor)
-
-    def __post_init__(self) -> None:
-        if self.progress_mode not in MODES:
-            raise ArmError(f"progress mode must be one of {MODES}, got {self.progress_mode!r}")
-        if not 0.0 <= self.completion_threshold <= 1.0:
-            raise ArmError(f"completion threshold must be in [0, 1], got {self.completion_threshold}")
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,19 +29,10 @@ from arm_ros.core.sampling import Sampling
 from arm_ros.io.discover import find_bags
 from arm_ros.model.losses import IGNORE
 from arm_ros.pipeline.cache import EpisodeSteps, read_steps
+from arm_ros.training.config import LabelOptions
 
 log = logging.getLogger("arm_ros.dataset")
 DEFAULT_REGRESS_FRACTION = 0.5  # when nothing else tells: a regressive second loses half
-
-
-@dataclass
-class LabelOptions:
-    """Where labels come from and how pseudo-labels count."""
-
-    dirs: Sequence[Path] = ()
-    pseudo_weight: float = 0.5
-    pseudo_confidence: float = 0.0
-    pseudo_regress_confidence: float | None = None  # the bar for regressive pseudo-labels; None: pseudo_confidence
 
 
 @dataclass

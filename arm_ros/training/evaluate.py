@@ -25,7 +25,7 @@ from arm_ros.pipeline.annotate import AnnotateOptions, EncodedEpisode, annotate_
 from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.pipeline.cache import encode_cached
 from arm_ros.pipeline.engine import Engine
-from arm_ros.pipeline.scorer import ScorerSettings
+from arm_ros.core.progress import ScorerSettings
 from arm_ros.training.dataset import Episode
 
 CLASSES = ("regress", "stagnant", "progress")

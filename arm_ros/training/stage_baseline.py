@@ -30,9 +30,9 @@ from arm_ros.model.network import ArmModel, mlp
 from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.pipeline.backends import StepEncoder
 from arm_ros.pipeline.engine import Engine, load_engine
+from arm_ros.training.config import TrainConfig
 from arm_ros.training.dataset import Episode
 from arm_ros.training.train import (
-    TrainConfig,
     chunks_of,
     chunks_per_batch,
     optimizer,

@@ -13,7 +13,7 @@ per chunk; for frozen features, Gaussian noise on the features (`feature_noise`,
 unit-norm per-camera CLIP embedding) and camera dropout (each camera's feature of a step is zeroed
 with probability `camera_dropout`), since the images no longer pass through the network.
 
-AdamW with linear warm-up and cosine decay. `RECIPES` holds the defaults: `cold-start` (tens of
+AdamW with linear warm-up and cosine decay. `training.config.RECIPES` holds the defaults: `cold-start` (tens of
 episodes, what `arm train` uses unless told otherwise) and `paper` (the paper's large-data table).
 """
 from __future__ import annotations
@@ -36,39 +36,8 @@ from arm_ros.model.losses import IGNORE, arm_loss
 from arm_ros.model.network import ArmModel
 from arm_ros.pipeline.cache import encode_cached
 from arm_ros.pipeline.engine import load_engine
+from arm_ros.training.config import TrainConfig
 from arm_ros.training.dataset import Episode, dataset_statistics
-
-RECIPES = {
-    # tens of episodes on a CPU: a small aggregator, many epochs, a high learning rate, a short warm-up
-    "cold-start": {"d_model": 128, "n_layers": 4, "n_heads": 4, "epochs": 30, "batch_size": 32, "lr": 3e-4,
-                   "warmup_steps": 100},
-    # the paper's table: d 512, 8 layers, 2 epochs, batch 64, lr 5e-5, 1000 warm-up steps
-    "paper": {"d_model": 512, "n_layers": 8, "n_heads": 8, "epochs": 2, "batch_size": 64, "lr": 5e-5,
-              "warmup_steps": 1000},
-}
-DEFAULT_RECIPE = "cold-start"
-
-
-@dataclass
-class TrainConfig:
-    epochs: int = RECIPES[DEFAULT_RECIPE]["epochs"]
-    batch_size: int = RECIPES[DEFAULT_RECIPE]["batch_size"]  # windows per optimizer step (rounded to chunks)
-    lr: float = RECIPES[DEFAULT_RECIPE]["lr"]
-    weight_decay: float = 1e-3
-    warmup_steps: int = RECIPES[DEFAULT_RECIPE]["warmup_steps"]
-    lambda_int: float = 1.0
-    lambda_succ: float = 1.0
-    focal_gamma: float = 2.0
-    focal_alpha: float = 2.0
-    bf16: bool = False
-    augment: bool = True
-    feature_noise: float = 0.01
-    camera_dropout: float = 0.1
-    chunk: int = 12  # ticks encoded together; must be >= window
-    regress_fraction: float | None = None  # None: measured on labels with progress, else 0.5
-    device: str = "cpu"
-    seed: int = 0
-
 
 @dataclass(frozen=True)
 class Chunk:

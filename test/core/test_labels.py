@@ -19,7 +19,8 @@ from arm_ros.core.labels import (
     load_labels,
     write_labels,
 )
-from arm_ros.training.dataset import LabelOptions, choose_labels
+from arm_ros.training.config import LabelOptions
+from arm_ros.training.dataset import choose_labels
 
 U = EpisodeLabels.UNLABELLED
 BAGS = Path(__file__).resolve().parents[2] / "bags"

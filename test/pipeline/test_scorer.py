@@ -13,7 +13,8 @@ from arm_ros.io import EpisodeReader
 from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.pipeline import annotate as annotate_module
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
-from arm_ros.pipeline.scorer import CausalScorer, Score, ScorerSettings
+from arm_ros.core.progress import ScorerSettings
+from arm_ros.pipeline.scorer import CausalScorer, Score
 from arm_ros.testing.models import small_model
 
 BAG = Path(__file__).resolve().parents[2] / "bags" / "episode_0900_regrasp"

@@ -19,8 +19,9 @@ from arm_ros.model.checkpoint import load_config
 from arm_ros.model.encoders import ClipEncoder
 from arm_ros.pipeline.cache import EpisodeSteps
 from arm_ros.testing.clip_random import save_random_clip
-from arm_ros.training.dataset import Episode, LabelOptions, load_episodes
-from arm_ros.training.train import TrainConfig, chunk_tensors, chunks_of, unfold
+from arm_ros.training.config import LabelOptions, TrainConfig
+from arm_ros.training.dataset import Episode, load_episodes
+from arm_ros.training.train import chunk_tensors, chunks_of, unfold
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
 NAMES = ("episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall")
