@@ -13,6 +13,7 @@ from arm_ros.cli.common import (
     setup_inference,
 )
 from arm_ros.core import awbc, progress
+from arm_ros.pipeline import annotation
 from arm_ros.pipeline.weights import WeightOptions
 
 
@@ -27,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm annotate /shared/fleet/ --ray auto --out /shared/annotations   # on a Ray cluster (arm_ros[ray])""")
     an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
-    an.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
+    an.add_argument("--mode", choices=annotation.MODES, default=annotation.MODES[0],
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
     an.add_argument("--progress-mode", choices=progress.MODES, default=progress.ScorerSettings.progress_mode)
     an.add_argument("--fragment", action="store_true",

@@ -6,6 +6,7 @@ import secrets
 
 from arm_ros.cli.common import add_cache_args, add_sampling_args, command, sampling_from, setup_inference
 from arm_ros.core.errors import ArmError
+from arm_ros.pipeline import annotation
 
 LOCALHOST = "127.0.0.1"
 DEFAULT_PORT = 8770
@@ -23,7 +24,7 @@ success, u undoes, n / p next / previous episode. Labels autosave to <bag>.label
     lb.add_argument("paths", nargs="+", metavar="BAG", help="bag directories, .mcap files, or folders of them")
     lb.add_argument("--model", default=None,
                     help="prefill the model's predictions as suggestions (default: none; frames at --image-size)")
-    lb.add_argument("--mode", choices=("mimo", "causal"), default="mimo",
+    lb.add_argument("--mode", choices=annotation.MODES, default=annotation.MODES[0],
                     help="with --model: `arm annotate`'s MIMO windows or the live node's causal window (default: mimo)")
     lb.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                     help="frame size shown without --model (default: 96 72, `arm train`'s cnn input)")

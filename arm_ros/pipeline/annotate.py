@@ -42,7 +42,7 @@ from arm_ros.io.discover import bag_name, find_bags
 from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
-from arm_ros.pipeline.annotation import EpisodeAnnotation, write_reward_mcap
+from arm_ros.pipeline.annotation import MODES, EpisodeAnnotation, write_reward_mcap
 from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, steps_key
 from arm_ros.pipeline.engine import Engine, window_starts
 from arm_ros.core.progress import ScorerSettings
@@ -51,7 +51,6 @@ from arm_ros.pipeline.weights import FrameSource, WeightOptions, write_frame_out
 
 log = logging.getLogger("arm_ros.annotate")
 
-MODES = ("mimo", "causal")
 PROGRESS_SCHEMA = pa.schema([
     ("episode", pa.string()), ("t_ns", pa.int64()), ("advantage", pa.int8()), ("p_regress", pa.float32()),
     ("p_stagnant", pa.float32()), ("p_progress", pa.float32()), ("completion", pa.float32()),
@@ -60,7 +59,7 @@ PROGRESS_SCHEMA = pa.schema([
 
 @dataclass
 class AnnotateOptions:
-    mode: str = "mimo"
+    mode: str = MODES[0]  # pipeline.annotation.MODES
     scoring: ScorerSettings = field(default_factory=ScorerSettings)  # progress mode, completion threshold
     weights: WeightOptions = field(default_factory=WeightOptions)  # the per-frame weights (pipeline.weights)
     fragment: bool = False  # DAgger fragments: start at the sidecar's progress_before, not at the task's beginning

@@ -19,6 +19,7 @@ from arm_ros.io.typestore import ARM_REWARD, header, stamp, typestore
 from arm_ros.pipeline.cache import EpisodeSteps
 
 REWARD_TOPIC = "/arm/reward"
+MODES = ("mimo", "causal")  # how an annotation is made, the default first: MIMO windows, or the node's causal window
 
 
 @dataclass
