@@ -20,7 +20,7 @@ Each row keeps the best of up to 3 rounds, and a row that has taken a minute is 
 so the slow rows (torch fp32 on a small CPU) do not stretch the run. Rows in a precision this CPU
 only emulates (bf16 without AMX-BF16 or AVX512-BF16: tens of times slower than fp32) are skipped
 with a one-line reason, so the bench finishes in bounded time on every CPU. `ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` runs it as an AVX2-only CPU
-(torch's and OpenVINO's kernels and the flags read here all follow the cap).
+(OpenVINO's kernels, torch's fp32 ones through MKL, and the flags read here all follow the caps).
 cnn is the bundled checkpoint; clip is ViT-B/32 with random weights (throughput does not depend on
 them) and a paper-size aggregator (d 512, 8 layers). The baseline is the project's best torch
 path (clip bf16 + torch.compile + freezing where bf16 is native, else fp32); the issue's targets

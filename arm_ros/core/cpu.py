@@ -4,9 +4,10 @@ Machines of one kind come with different CPUs (AMX, AVX-512 with bf16/VNNI, AVX-
 alone), and the fast precision on one is emulated and tens of times slower on another, so every
 choice that depends on the CPU (`--precision auto`, the benchmarks' roofline) reads it here.
 
-`ONEDNN_MAX_CPU_ISA` (oneDNN's own cap, which torch's and OpenVINO's oneDNN honour) caps the
-flags reported too, so one machine can run the suite as a lesser CPU does and the precision
-choice agrees with the kernels the libraries dispatch: `ONEDNN_MAX_CPU_ISA=AVX2 make test`.
+`ONEDNN_MAX_CPU_ISA` (oneDNN's own cap, which OpenVINO's kernels follow; MKL_ENABLE_INSTRUCTIONS
+does the same for torch's fp32 ones) caps the flags reported too, so one machine can run the suite
+as a lesser CPU does and the precision choice agrees with the kernels the libraries dispatch:
+`ONEDNN_MAX_CPU_ISA=AVX2 make test`.
 """
 from __future__ import annotations
 

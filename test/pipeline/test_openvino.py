@@ -90,7 +90,7 @@ def test_auto_reads_the_cpu_flags(tmp_path, monkeypatch):
 
 
 def test_cpu_classes_and_the_isa_cap(tmp_path, monkeypatch):
-    """ONEDNN_MAX_CPU_ISA (which torch's and OpenVINO's oneDNN honour) caps the flags the precision choice
+    """ONEDNN_MAX_CPU_ISA (which OpenVINO's kernels follow) caps the flags the precision choice
     reads, so a suite written on an AMX machine can be run as an AVX2 one."""
     cpuinfo = tmp_path / "cpuinfo"
     cpuinfo.write_text("model name\t: Sapphire\nflags\t\t: fma avx2 avx512f avx512bw avx512_vnni avx512_bf16 "
