@@ -18,8 +18,8 @@ FLAGS = ("amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx_vnni", "avx5
 NATIVE_BF16 = frozenset({"amx_bf16", "avx512_bf16"})
 VNNI = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 AMX = frozenset({"amx_bf16", "amx_int8", "amx_tile"})
-AVX512 = frozenset(f for f in ("avx512f", "avx512dq", "avx512cd", "avx512bw", "avx512vl", "avx512_bf16",
-                               "avx512_vnni", "avx512_fp16", "avx512_vbmi", "avx512ifma"))
+AVX512 = frozenset({"avx512f", "avx512dq", "avx512cd", "avx512bw", "avx512vl", "avx512_bf16", "avx512_vnni",
+                    "avx512_fp16", "avx512_vbmi", "avx512ifma"})
 
 # What each ONEDNN_MAX_CPU_ISA level takes away from the flags (oneDNN's order: AVX2 < AVX2_VNNI,
 # AVX2 < AVX512_CORE < AVX512_CORE_VNNI < AVX512_CORE_BF16 < AVX512_CORE_AMX).
