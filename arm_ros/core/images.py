@@ -21,18 +21,56 @@ RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
 COMPRESSED_FORMATS = ("jpeg", "png")
 
 
-def decode_raw(msg: object) -> np.ndarray:
-    """Decode a sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) honouring `step` padding."""
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
+PNG_START, PNG_END = b"\x89PNG\r\n\x1a\n", b"\x00\x00\x00\x00IEND\xaeB`\x82"  # signature, empty IEND chunk
+TAIL_BYTES = 64  # how much of a frame's end is looked at for its end marker (past any zero padding)
+
+
+def raw_problem(msg: object) -> tuple[str, str] | None:
+    """(kind, text) of what makes a sensor_msgs/Image undecodable, or None: an encoding the decoder does
+    not know ("image_encoding"), or a `step`, `height * step` and `data` that disagree ("image_geometry").
+    Reads no pixel, so the live node's intake can afford it on every frame."""
     encoding = str(msg.encoding).lower()
     if encoding not in RAW_ENCODINGS:
-        raise ImageError(f"unsupported Image encoding {msg.encoding!r} (supported: {', '.join(RAW_ENCODINGS)})")
+        return "image_encoding", (f"unsupported Image encoding {msg.encoding!r} "
+                                  f"(supported: {', '.join(RAW_ENCODINGS)})")
+    channels = RAW_ENCODINGS[encoding][0]
+    height, width, step, size = int(msg.height), int(msg.width), int(msg.step), len(memoryview(msg.data))
+    if height == 0 or width == 0 or step < width * channels or size < height * step:
+        return "image_geometry", f"Image {width}x{height} {encoding} step {step} does not match its {size} data bytes"
+    return None
+
+
+def compressed_problem(msg: object) -> tuple[str, str] | None:
+    """(kind, text) of a sensor_msgs/CompressedImage that cannot be a whole JPEG or PNG, or None: a format
+    other than jpeg/png or data without either signature ("compressed_format"), or data cut before its end
+    marker, JPEG's EOI or PNG's IEND chunk ("compressed_truncated"). Looks at the first and last bytes only,
+    without decoding; a frame that passes may still fail to decode (`decode_compressed` says so)."""
+    fmt = str(msg.format).lower()
+    if not any(f in fmt for f in COMPRESSED_FORMATS):
+        return "compressed_format", f"unsupported CompressedImage format {msg.format!r} (supported: jpeg, png)"
+    data = memoryview(msg.data).cast("B")
+    head, tail = bytes(data[:8]), bytes(data[-TAIL_BYTES:]).rstrip(b"\x00")
+    for start, end in ((JPEG_START, JPEG_END), (PNG_START, PNG_END)):
+        if head.startswith(start):
+            return None if tail.endswith(end) else (
+                "compressed_truncated", f"CompressedImage ({msg.format}) of {len(data)} bytes is cut: no "
+                f"{'JPEG end marker' if start == JPEG_START else 'PNG IEND chunk'} at its end")
+        if start.startswith(head):
+            return "compressed_truncated", f"CompressedImage ({msg.format}) of {len(data)} bytes is cut short"
+    return "compressed_format", (f"CompressedImage ({msg.format}) data of {len(data)} bytes is neither JPEG "
+                                 f"nor PNG (starts {head[:4].hex()})")
+
+
+def decode_raw(msg: object) -> np.ndarray:
+    """Decode a sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) honouring `step` padding."""
+    problem = raw_problem(msg)
+    if problem is not None:
+        raise ImageError(problem[1])
+    encoding = str(msg.encoding).lower()
     channels, conversion = RAW_ENCODINGS[encoding]
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     buf = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    if height == 0 or width == 0 or step < width * channels or buf.size < height * step:
-        raise ImageError(
-            f"Image {width}x{height} {encoding} step {step} does not match its {buf.size} data bytes"
-        )
     img = buf[: height * step].reshape(height, step)[:, : width * channels].reshape(height, width, channels)
     if conversion is None:
         return np.ascontiguousarray(img)

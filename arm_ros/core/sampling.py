@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -23,6 +24,7 @@ from arm_ros.core.errors import ArmError, StateError
 from arm_ros.core.presets import CAMERAS, STATE_DIM, Preset, StateSource
 from arm_ros.core.time import DEFAULT_LATENCY_S, NS, max_age_ns, seconds
 from arm_ros.core.images import decode_image
+from arm_ros.core.messages import MessageCheck, state_problem
 
 STAMP_SOURCES = ("header", "receive")
 
@@ -82,24 +84,21 @@ def header_stamp_ns(raw: bytes | memoryview) -> int:
     return sec * NS + nanosec
 
 
+def candidates(records: Iterable[Record], t_ns: int, max_age_ns: int, stamp_source: str,
+               latency_ns: int = 0) -> list[Record]:
+    """The records received by t + latency whose time is at or before t and not older than max_age, latest
+    first. Ties (duplicate stamps) go to the one received last, as a live subscriber would keep it, and
+    then to the one that came last."""
+    eligible = [(rec.time(stamp_source), rec.recv_ns, i, rec) for i, rec in enumerate(records)
+                if rec.recv_ns <= t_ns + latency_ns and 0 <= t_ns - rec.time(stamp_source) <= max_age_ns]
+    return [rec for *_, rec in sorted(eligible, key=lambda e: e[:3], reverse=True)]
+
+
 def pick_latest(records: Iterable[Record], t_ns: int, max_age_ns: int, stamp_source: str,
                 latency_ns: int = 0) -> Record | None:
-    """The latest record received by t + latency whose time is at or before t and not older than max_age.
-
-    Ties (duplicate stamps) go to the one received last, as a live subscriber would keep it.
-    """
-    best: Record | None = None
-    for rec in records:
-        if rec.recv_ns > t_ns + latency_ns:
-            continue
-        time = rec.time(stamp_source)
-        if time > t_ns or t_ns - time > max_age_ns:
-            continue
-        if best is None or time > best.time(stamp_source) or (
-            time == best.time(stamp_source) and rec.recv_ns >= best.recv_ns
-        ):
-            best = rec
-    return best
+    """The latest of `candidates`, or None when there is none."""
+    found = candidates(records, t_ns, max_age_ns, stamp_source, latency_ns)
+    return found[0] if found else None
 
 
 def tick_times(start_ns: int, end_ns: int, rate_hz: float) -> list[int]:
@@ -114,26 +113,16 @@ def assemble_state(messages: Sequence[object], sources: Sequence[StateSource]) -
     """Concatenate the preset's joints (left arm, then right arm) from JointState messages.
 
     Raises StateError naming the topic when a joint is missing, the count is wrong or a value is
-    not finite.
+    not finite (messages.state_problem, the check the sampler already passed them by).
     """
     parts: list[np.ndarray] = []
     for msg, src in zip(messages, sources, strict=True):
+        problem = state_problem(msg, src)
+        if problem is not None:
+            raise StateError(src.topic, problem.text)
         position = np.asarray(msg.position, dtype=np.float64)
-        if src.names:
-            names = list(msg.name)
-            missing = [n for n in src.names if n not in names]
-            if missing:
-                raise StateError(src.topic, f"joints {missing} missing (message has {names})")
-            values = position[[names.index(n) for n in src.names]] if len(position) == len(names) else None
-            if values is None:
-                raise StateError(src.topic, f"{len(names)} names but {len(position)} positions")
-        else:
-            if len(position) <= max(src.indices):
-                raise StateError(src.topic, f"{len(position)} joint positions, preset needs {max(src.indices) + 1}")
-            values = position[list(src.indices)]
-        if not np.all(np.isfinite(values)):
-            raise StateError(src.topic, f"non-finite joint positions {values.tolist()}")
-        parts.append(values)
+        parts.append(position[[list(msg.name).index(n) for n in src.names]] if src.names
+                     else position[list(src.indices)])
     state = np.concatenate(parts).astype(np.float32)
     assert state.shape == (STATE_DIM,)
     return state
@@ -173,11 +162,14 @@ class _TickProblem(Exception):
 
 
 class TickSampler:
-    """The one tick builder: from each stream's candidate messages to a Tick (pick, decode, assemble).
+    """The one tick builder: from each stream's candidate messages to a Tick (pick, check, decode, assemble).
 
     EpisodeReader feeds it records read from a bag (decoded from CDR on demand); the reward node feeds
-    it the messages its subscriptions buffered. Same picks, same decoder, same state assembly, same
-    problems: that is what makes offline annotation equal to what the node publishes live.
+    it the messages its subscriptions buffered. Same picks, same check, same decoder, same state
+    assembly, same problems: that is what makes offline annotation equal to what the node publishes live.
+    A stream's latest message that fails `messages.MessageCheck` is passed over for the latest good one
+    (the node drops such messages at intake, so it never buffers them); only candidates are decoded,
+    latest first. `dropped` counts the distinct records passed over, per (stream, kind).
     """
 
     def __init__(self, preset: Preset, topics: Mapping[str, str], sampling: Sampling, *,
@@ -186,32 +178,86 @@ class TickSampler:
         self.max_age_ns, self.stamp_source, self.latency_ns = sampling.max_age_ns, sampling.stamp_source, \
             sampling.latency_ns
         self.image_size, self.source, self.warn = image_size, source, warn
+        self.check = MessageCheck(preset, self.max_age_ns, self.stamp_source)
+        self.dropped: Counter[tuple[str, str]] = Counter()
+        self._seen: set[tuple[str, int, int]] = set()  # bad records counted already (a window can overlap the next)
 
     def build(self, index: int, t_ns: int, records: Mapping[str, Sequence[Record]],
               to_msg: Callable[[str, Record], object]) -> Tick:
         """The tick at t_ns; `to_msg(key, record)` returns the record's message (decoding it if needed)."""
         tick = Tick(index=index, t_ns=t_ns)
-        picked: dict[str, Record] = {}
-        for key, topic in self.topics.items():
-            rec = pick_latest(records.get(key, ()), t_ns, self.max_age_ns, self.stamp_source, self.latency_ns)
-            if rec is None:
-                tick.problem = f"{topic} stale (no message in the {self.max_age_ns / NS:.2f} s before the tick)"
-                tick.problem_key, tick.problem_kind = key, "stale"
-                self.warn((key, "stale"), f"{self.source}: {topic} at {seconds(t_ns)}: {tick.problem}; "
-                          "such ticks are skipped")
-                return tick
-            picked[key] = rec
-            tick.stamps_ns[key] = rec.time(self.stamp_source)
+        found: dict[str, list[Record]] = {}
+        for key in self.topics:  # stamps first: they need no decoding, and a stale stream decodes nothing
+            dropped: list[str] = []
+            found[key] = [rec for rec in candidates(records.get(key, ()), t_ns, self.max_age_ns, self.stamp_source,
+                                                    self.latency_ns) if self._passes(key, rec, None, dropped)]
+            if not found[key]:
+                return self._stale(tick, key, t_ns, dropped)
+        picked: dict[str, object] = {}
         try:
+            for key in self.topics:
+                dropped = []
+                pick = self._guard(key, t_ns, lambda k=key, d=dropped: self._first_good(k, found[k], to_msg, d))
+                if pick is None:
+                    return self._stale(tick, key, t_ns, dropped)
+                tick.stamps_ns[key], picked[key] = pick[0].time(self.stamp_source), pick[1]
             for cam in CAMERAS:
-                msg = self._guard(cam, t_ns, lambda: to_msg(cam, picked[cam]))
-                tick.images[cam] = self._guard(cam, t_ns, lambda m=msg: decode_image(m, self.image_size))
-            states = [self._guard(s.topic, t_ns, lambda s=s: to_msg(s.topic, picked[s.topic]))
-                      for s in self.preset.state]
-            tick.state = self._guard("state", t_ns, lambda: assemble_state(states, self.preset.state))
+                tick.images[cam] = self._guard(cam, t_ns, lambda m=picked[cam]: decode_image(m, self.image_size))
+            tick.state = self._guard("state", t_ns, lambda: assemble_state([picked[s.topic] for s in self.preset.state],
+                                                                           self.preset.state))
         except _TickProblem as problem:
             tick.problem, tick.problem_key, tick.problem_kind = str(problem), problem.key, problem.kind
             tick.images.clear()
+        return tick
+
+    def first(self, key: str, records: Iterable[Record], to_msg: Callable[[str, Record], object]) -> Record | None:
+        """The first of `records` (in the order given) that passes the check: the streams' first good
+        messages anchor the ticks, offline as live, where the node never buffers a bad one (a message
+        that does not decode is not good either). Without a good one, the first record: its ticks are
+        then each stale, saying what was dropped, where a live node would not tick at all."""
+        fallback = None
+        for rec in records:
+            fallback = fallback or rec
+            try:
+                if self._passes(key, rec, None, []) and self._passes(key, rec, to_msg(key, rec), []):
+                    return rec
+            except ArmError:
+                continue
+        return fallback
+
+    def _first_good(self, key: str, recs: Sequence[Record], to_msg: Callable[[str, Record], object],
+                    dropped: list[str]) -> tuple[Record, object] | None:
+        """The latest candidate whose message passes the check, with its message; bad ones cost one decode."""
+        for rec in recs:
+            msg = to_msg(key, rec)
+            if self._passes(key, rec, msg, dropped):
+                return rec, msg
+        return None
+
+    def _passes(self, key: str, rec: Record, msg: object | None, dropped: list[str]) -> bool:
+        """Whether the record passes the check (its stamp alone while `msg` is None); a bad one is counted
+        once, warned once per (stream, kind) and its kind added to `dropped`."""
+        problem = self.check.stamp(rec.stamp_ns, rec.recv_ns) if msg is None else self.check.content(key, msg)
+        if problem is None:
+            return True
+        dropped.append(problem.kind)
+        if (key, rec.recv_ns, rec.stamp_ns) not in self._seen:
+            self._seen.add((key, rec.recv_ns, rec.stamp_ns))
+            self.dropped[key, problem.kind] += 1
+        self.warn((key, problem.kind), f"{self.source}: {self.topics[key]} at {seconds(rec.recv_ns)}: {problem.text}; "
+                  "such messages are passed over for the latest good one")
+        return False
+
+    def _stale(self, tick: Tick, key: str, t_ns: int, dropped: Sequence[str]) -> Tick:
+        """Tick t cannot be used: no (good) message of stream `key` in the max_age before it."""
+        why = f"no message in the {self.max_age_ns / NS:.2f} s before the tick"
+        if dropped:
+            why = f"no good message in the {self.max_age_ns / NS:.2f} s before the tick: {len(dropped)} dropped " \
+                  f"({', '.join(sorted(set(dropped)))})"
+        tick.problem = f"{self.topics[key]} stale ({why})"
+        tick.problem_key, tick.problem_kind = key, "stale"
+        self.warn((key, "stale"), f"{self.source}: {self.topics[key]} at {seconds(t_ns)}: {tick.problem}; "
+                  "such ticks are skipped")
         return tick
 
     def _guard(self, key: str, t_ns: int, fn):  # noqa: ANN001, ANN202 - tiny local helper

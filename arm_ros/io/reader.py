@@ -210,14 +210,15 @@ class EpisodeReader:
 
     def first_tick_ns(self) -> int:
         """Ticks start at the first instant at which every stream has a message: the latest of
-        the streams' first times (stamps or receive times, per stamp_source)."""
+        the streams' first good messages' times (stamps or receive times, per stamp_source;
+        TickSampler.first)."""
         firsts = []
-        for topic, _, conns in self.streams.values():
-            first = next(self._timed(conns), None)
+        for key, (topic, _, conns) in self.streams.items():
+            first = self._sampler.first(key, (rec for _, rec in self._timed(conns)), self._decode)
             if first is None:
                 raise BagError(f"{self.path}: topic {topic}: none of its {sum(c.msgcount for c in conns)} "
                                "messages can be read")
-            firsts.append(first[1].time(self.stamp_source))
+            firsts.append(first.time(self.stamp_source))
         return max(firsts)
 
     def tick_times(self) -> list[int]:

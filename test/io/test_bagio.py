@@ -117,15 +117,19 @@ def test_wrong_joint_count_and_nan(tmp_path: Path, trossen):
     bag = write_events(tmp_path / "short", trossen, lambda k: (names[:6], [0.0] * 6))
     with EpisodeReader(bag, trossen) as reader:
         ticks = list(reader.ticks())
-    assert ticks and not any(t.valid for t in ticks)
-    assert "/follower_left/joint_states at 1.000 s: joints ['gripper'] missing" in ticks[0].problem
-    assert str(bag) in ticks[0].problem
+        warnings = "\n".join(reader.warnings)
+    assert ticks and not any(t.valid for t in ticks)  # every message passed over: the stream is stale, saying why
+    assert "/follower_left/joint_states stale" in ticks[0].problem and "(state_names)" in ticks[0].problem
+    assert f"{bag}: /follower_left/joint_states at 1.000 s: joints ['gripper'] missing" in warnings, warnings
 
-    bag = write_events(tmp_path / "nan", trossen, lambda k: (names, [np.nan if k > 9 else 0.0] * 7))
+    # NaN from 1.5 s: every message of tick 2 s (a NaN after a good one in the window would pass over to it)
+    bag = write_events(tmp_path / "nan", trossen, lambda k: (names, [np.nan if k > 4 else 0.0] * 7))
     with EpisodeReader(bag, trossen) as reader:
         ticks = list(reader.ticks())
+        warnings = "\n".join(reader.warnings)
     assert [t.valid for t in ticks] == [True, False]
-    assert "non-finite joint positions" in ticks[1].problem and "2.000 s" in ticks[1].problem
+    assert "stale" in ticks[1].problem and "(state_nonfinite)" in ticks[1].problem
+    assert "non-finite joint positions" in warnings, warnings
 
 
 def test_unknown_encoding_names_topic(tmp_path: Path, trossen):
@@ -133,8 +137,9 @@ def test_unknown_encoding_names_topic(tmp_path: Path, trossen):
     bag = write_events(tmp_path / "yuv", trossen, lambda k: (names, [0.0] * 7), encoding="yuv422")
     with EpisodeReader(bag, trossen) as reader:
         ticks = list(reader.ticks())
-    assert not ticks[0].valid
-    assert "/cam_high/camera/color/image_rect_raw at 1.000 s: unsupported Image encoding 'yuv422'" in ticks[0].problem
+        warnings = "\n".join(reader.warnings)
+    assert not ticks[0].valid and "(image_encoding)" in ticks[0].problem
+    assert "/cam_high/camera/color/image_rect_raw at 1.000 s: unsupported Image encoding 'yuv422'" in warnings, warnings
 
 
 def test_out_of_order_and_duplicate_stamps_warn(tmp_path: Path, trossen):
