@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from arm_ros.core.atomic import clean_stale_temps
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import write_labels
 from arm_ros.core.presets import Preset
@@ -43,7 +44,7 @@ from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
 from arm_ros.pipeline.annotation import MODES, EpisodeAnnotation, write_reward_mcap
-from arm_ros.pipeline.cache import EpisodeSteps, read_encoded, steps_key
+from arm_ros.pipeline.cache import EpisodeSteps, clean_cache, read_encoded, steps_key
 from arm_ros.pipeline.engine import Engine, window_starts
 from arm_ros.core.progress import ScorerSettings
 from arm_ros.pipeline.scorer import CausalScorer
@@ -229,6 +230,8 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     names = [bag_name(b) for b in bags]
     if len(set(names)) != len(names):
         raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
+    clean_stale_temps(out, parts, out / "labels")  # a killed run's temporaries, never a live run's
+    clean_cache(cache_dir)
     failures: dict[str, str] = {}
     done, todo = _resume(bags, names, parts, engine, preset, opts, sampling)
     bar = tqdm(total=len(bags), initial=len(done), desc="annotating", unit="bag")

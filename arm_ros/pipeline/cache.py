@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arm_ros.core.atomic import atomic_path
+from arm_ros.core.atomic import atomic_path, clean_stale_temps
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling, Tick
 from arm_ros.io import EpisodeReader
@@ -92,6 +92,13 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], sam
                          state=steps.state, newest_ns=steps.newest_ns, frame_ns=steps.frame_ns,
                          warnings=np.array(warnings, dtype=str))
     return steps
+
+
+def clean_cache(cache_dir: str | Path | None) -> None:
+    """Remove what killed writers left in the cache (core.atomic.clean_stale_temps): called on start by
+    the commands that fill it, so an interrupted run leaves no temporary behind for good."""
+    if cache_dir is not None:
+        clean_stale_temps(cache_dir, Path(cache_dir) / "features")
 
 
 def _features_path(key: str, encoder_id: str, cache_dir: str | Path | None) -> Path | None:
