@@ -211,19 +211,23 @@ class TickSampler:
         return tick
 
     def first(self, key: str, records: Iterable[Record], to_msg: Callable[[str, Record], object]) -> Record | None:
-        """The first of `records` (in the order given) that passes the check: the streams' first good
-        messages anchor the ticks, offline as live, where the node never buffers a bad one (a message
-        that does not decode is not good either). Without a good one, the first record: its ticks are
-        then each stale, saying what was dropped, where a live node would not tick at all."""
+        """The first of `records` (in the order given) that is `good`: the streams' first good messages
+        anchor the ticks, offline as live, where the node never buffers a bad one. Without a good one,
+        the first record: its ticks are then each stale, saying what was dropped, where a live node
+        would not tick at all."""
         fallback = None
         for rec in records:
             fallback = fallback or rec
-            try:
-                if self._passes(key, rec, None, []) and self._passes(key, rec, to_msg(key, rec), []):
-                    return rec
-            except ArmError:
-                continue
+            if self.good(key, rec, to_msg):
+                return rec
         return fallback
+
+    def good(self, key: str, rec: Record, to_msg: Callable[[str, Record], object]) -> bool:
+        """Whether the record passes the check (counted and warned if not); one that does not decode is not."""
+        try:
+            return self._passes(key, rec, None, []) and self._passes(key, rec, to_msg(key, rec), [])
+        except ArmError:
+            return False
 
     def _first_good(self, key: str, recs: Sequence[Record], to_msg: Callable[[str, Record], object],
                     dropped: list[str]) -> tuple[Record, object] | None:
@@ -244,8 +248,8 @@ class TickSampler:
         if (key, rec.recv_ns, rec.stamp_ns) not in self._seen:
             self._seen.add((key, rec.recv_ns, rec.stamp_ns))
             self.dropped[key, problem.kind] += 1
-        self.warn((key, problem.kind), f"{self.source}: {self.topics[key]} at {seconds(rec.recv_ns)}: {problem.text}; "
-                  "such messages are passed over for the latest good one")
+        self.warn((key, problem.kind), f"{self.source}: {self.topics[key]} at {seconds(rec.recv_ns)}: {problem.text} "
+                  f"({problem.kind}); such messages are passed over for the latest good one")
         return False
 
     def _stale(self, tick: Tick, key: str, t_ns: int, dropped: Sequence[str]) -> Tick:

@@ -183,6 +183,7 @@ class EpisodeReader:
 
     def _check_order(self, key: str, records: list[Record]) -> None:
         topic = self.streams[key][0]
+        records = [r for r in records if self._sampler.check.stamp(r.stamp_ns, r.recv_ns) is None]  # unset, future
         for prev, rec in zip(records, records[1:]):
             if rec.stamp_ns < prev.stamp_ns:
                 self._warn((key, "order"), f"{self.path}: {topic} at {seconds(rec.recv_ns)}: header stamps "
@@ -192,13 +193,14 @@ class EpisodeReader:
                            f"header stamp {seconds(rec.stamp_ns)}")
 
     def stream_stamps_ns(self, key: str) -> np.ndarray:
-        """Times (per stamp_source) of every message of a stream, read without decoding them; up to
-        the damage when a file is cut. A time farther from the stream's median than the episode is
+        """Times (per stamp_source) of every good message of a stream (TickSampler.good: decoded for the
+        check, a JointState is cheap); up to the damage when a file is cut. A time farther from the stream's median than the episode is
         long (a damaged stamp) is left out with a warning: a frame there would stretch the episode."""
         times: list[int] = []
         try:
             for _, rec in self._timed(self.streams[key][2], stop_ns=self.end_ns + 1):
-                times.append(rec.time(self.stamp_source))
+                if self._sampler.good(key, rec, self._decode):  # a malformed one is no frame, live or offline
+                    times.append(rec.time(self.stamp_source))
         except BagDamage as exc:
             self._warn(("bag", "tail"), f"{exc}; using the messages before it", notice=True)
         out = np.asarray(times, dtype=np.int64)
