@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -25,7 +24,6 @@ configure_dds()
 import rclpy  # noqa: E402
 from arm_ros_msgs.msg import ArmReward  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
@@ -44,7 +42,7 @@ QUEUE = 1000  # reliable publishers with a deep history: nothing sent is lost on
 
 class FuzzPublisher:
     def __init__(self, node, bag: Path, per_kind: int, seed: int) -> None:  # noqa: ANN001 - an rclpy node
-        self.node = node
+        self.node = node  # spun while waiting (one thread: the subscriptions run between two publishes)
         self.events = bag_plan(bag, load_preset("trossen_aloha"), per_kind, seed)
         recording = open_recording(bag)
         try:
@@ -84,15 +82,21 @@ class FuzzPublisher:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.publish_clock(t_ns)
-            time.sleep(CLOCK_PERIOD_S)
+            self.spin(CLOCK_PERIOD_S)
+
+    def spin(self, seconds: float) -> None:
+        """Wait about `seconds`, taking in what the node published meanwhile."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            rclpy.spin_once(self.node, timeout_sec=left)
 
     def wait_for_node(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if all(p.get_subscription_count() for p in self.pubs.values()):
-                time.sleep(0.5)  # the subscriber's side of the match
+                self.spin(0.5)  # the subscriber's side of the match
                 return True
-            time.sleep(0.05)
+            self.spin(0.05)
         return False
 
     def play(self) -> None:
@@ -102,7 +106,7 @@ class FuzzPublisher:
         for t_ns, bad, topic, payload in self.timeline:
             due = start_wall + (t_ns - self.start_ns) / NS
             while (wait := due - time.monotonic()) > 0:
-                time.sleep(min(wait, CLOCK_PERIOD_S))
+                self.spin(min(wait, CLOCK_PERIOD_S))
                 self.publish_clock(min(t_ns, self.start_ns + int((time.monotonic() - start_wall) * NS)))
             self.publish_clock(t_ns)
             if bad:
@@ -132,10 +136,6 @@ def main() -> None:
     rclpy.init()
     node = rclpy.create_node("live_fuzz_publisher")
     fuzz = FuzzPublisher(node, args.bag, args.per_kind, args.seed)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
     try:
         if not fuzz.wait_for_node(args.wait):
             raise SystemExit(f"live_fuzz_publisher: no subscriber on every topic of {args.bag} in {args.wait:g} s")
@@ -143,7 +143,6 @@ def main() -> None:
             fuzz.play()
         args.report.write_text(json.dumps(fuzz.report(args.plays)))
     finally:
-        executor.shutdown()
         node.destroy_node()
         rclpy.shutdown()
 
