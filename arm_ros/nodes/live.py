@@ -11,6 +11,7 @@ discovery.
 - `ClockWatch`: a step of the ROS clock back by more than a threshold (sim time restarting, a bag
   played again), or forward by more than the threshold beyond the wall time that passed.
 - `EarlyEncoding`: a tick's frames encoded before the tick is due, and whether the tick may use them.
+- `DropCounts`: the malformed messages the intake dropped, per stream and kind, for /diagnostics.
 - `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
 - `choose_transport`: TOPIC (raw Image) if it is published, else TOPIC/compressed.
 - `trim_heap`: hands the heap's free pages back to the OS after each tick.
@@ -88,6 +89,35 @@ class StreamBuffers:
             buf = self.records[key]
             age = (t_ns - buf[-1].time(self.stamp_source)) / NS if buf else None
             return len(self.arrivals[key]) / RATE_WINDOW_S, age
+
+
+class DropCounts:
+    """Messages the intake dropped as malformed (core.messages), per stream and kind, since the node started,
+    and when each kind last came; thread-safe (the intake counts, the worker reports)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.counts: dict[str, dict[str, int]] = {}  # stream -> kind -> messages dropped
+        self.last_ns: dict[str, dict[str, int]] = {}  # stream -> kind -> receive time of the last one
+
+    def add(self, key: str, kind: str, recv_ns: int) -> bool:
+        """Count one; True for the first of its (stream, kind), which is the one the node logs."""
+        with self.lock:
+            counts = self.counts.setdefault(key, {})
+            counts[kind] = counts.get(kind, 0) + 1
+            self.last_ns.setdefault(key, {})[kind] = recv_ns
+            return counts[kind] == 1
+
+    def of(self, key: str) -> dict[str, int]:
+        """kind -> messages dropped on the stream, in the order the kinds first came."""
+        with self.lock:
+            return dict(self.counts.get(key, {}))
+
+    def recent(self, key: str, t_ns: int) -> list[str]:
+        """The kinds dropped on the stream within RATE_WINDOW_S of t_ns: what it keeps sending."""
+        window = round(RATE_WINDOW_S * NS)
+        with self.lock:
+            return sorted(k for k, last in self.last_ns.get(key, {}).items() if abs(t_ns - last) <= window)
 
 
 class TickSchedule:

@@ -3,7 +3,10 @@
 Intake and ticks are apart, so a busy CPU cannot make a frame that arrived in time look late:
 - intake (the executor thread): each stream's subscription (sensor-data QoS, queue depth a
   parameter) stamps a message's arrival with the rmw receive time from its message info, mapped
-  onto the ROS clock, and buffers it; nothing else heavy runs there.
+  onto the ROS clock, checks it (core.messages, no decoding) and buffers it; nothing else heavy
+  runs there. A malformed message is dropped, never buffered, counted per stream and kind in
+  /diagnostics (`dropped_<kind>`) and logged once per stream and kind; the stream's good messages
+  go on feeding the ticks, and a stream whose every message is dropped goes stale saying why.
 - ticks (a worker thread): at tick t (the checkpoint's rate unless `rate_hz` says otherwise,
   evaluated at t + latency) the shared TickSampler picks the causal step from the buffers, the
   Engine encodes it and the CausalScorer reuses the window's past steps. A worker that falls
@@ -45,6 +48,7 @@ from arm_ros.core.time import NS, stamp_ns
 from arm_ros.nodes.diagnostics import tick_statuses
 from arm_ros.nodes.live import (
     ClockWatch,
+    DropCounts,
     EarlyEncoding,
     StreamBuffers,
     TickSchedule,
@@ -140,6 +144,7 @@ class LiveReward:
         self.scorer = CausalScorer(self.engine, scorer_settings(p))
         self.early: EarlyEncoding | None = None
         self.stats, self.problems = TickStats(), {}  # problems: stream -> problem logged once until it clears
+        self.drops = DropCounts()  # malformed messages the intake dropped
         self.resets: queue.SimpleQueue[bool] = queue.SimpleQueue()  # for the worker: True = also the schedule
         self.outputs = RewardOutputs(node)
         self.service = node.create_service(Trigger, "~/reset", self.on_reset)
@@ -216,7 +221,13 @@ class LiveReward:
             return
         received = info.get("received_timestamp") or 0  # rmw receive time (system clock), 0 if unknown
         dwell = max(0, time.time_ns() - received) if received else 0  # how long it waited for this callback
-        self.buffers.add(key, Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell, msg=msg), now)
+        rec = Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell, msg=msg)
+        problem = self.sampler.check(key, msg, rec.stamp_ns, rec.recv_ns)
+        if problem is None:
+            self.buffers.add(key, rec, now)
+        elif self.drops.add(key, problem.kind, rec.recv_ns):
+            self.log.warning(f"dropping malformed messages on {self.topics[key]} ({problem.kind}): {problem.text}; "
+                             f"counted in /diagnostics as dropped_{problem.kind}, logged once")
 
     def discover(self) -> None:
         """Timer: settle cameras whose transport now shows in the graph; say what is still missing."""
@@ -305,14 +316,17 @@ class LiveReward:
             self.skip(tick)
         self.stats.finished(time.monotonic() - started, self.sampling.period_ns / NS)
         self.outputs.diagnostics(tick_statuses(self.node.get_name(), {k: self.topics[k] for k in self.keys},
-                                               self.buffers, t_ns, self.sampling.max_age_s, self.stats, self.problems))
+                                               self.buffers, t_ns, self.sampling.max_age_s, self.stats, self.problems,
+                                               self.drops))
         trim_heap()  # after publishing: off the latency path
 
     def skip(self, tick: Tick) -> None:
         self.stats.invalid += 1
         if self.problems.get(tick.problem_key) != tick.problem_kind:
             self.problems[tick.problem_key] = tick.problem_kind
-            self.log.warning(f"{tick.problem}; skipping ticks until it recovers")
+            dropping = self.drops.recent(tick.problem_key, tick.t_ns) if tick.problem_kind == "stale" else []
+            why = f": every message dropped ({', '.join(dropping)})" if dropping else ""
+            self.log.warning(f"{tick.problem}{why}; skipping ticks until it recovers")
 
     def compute(self, tick: Tick) -> None:
         for key in list(self.problems):

@@ -203,10 +203,19 @@ def test_bad_and_missing_inputs_skip_ticks_and_recover(robot, rclpy_context):
         stale = [s for d in diags for s in d.status if s.hardware_id == "/cam_high/camera/color/image_rect_raw"
                  and s.message == "stale"]
         assert stale, "diagnostics name the stale camera"
-        assert phase(encoding="yuv422") <= 1
-        assert phase(joints=6) <= 1
-        assert phase(nan=True) <= 1
+        # a stream whose every message is malformed: each dropped at intake, so the last good one serves until it
+        # is older than max_age, as when the stream stops, then the stream is stale (saying why)
+        assert phase(encoding="yuv422") <= 3
+        assert phase(joints=6) <= 3
+        assert phase(nan=True) <= 3
         assert node.poll() is None, "the node survived every bad input"
+        high = [s for d in diags for s in d.status if s.hardware_id == "/cam_high/camera/color/image_rect_raw"]
+        assert any(s.message == "stale: every message dropped (image_encoding)" for s in high), \
+            {s.message for s in high}
+        dropped = {v.key: int(v.value) for v in high[-1].values if v.key.startswith("dropped_")}
+        assert list(dropped) == ["dropped_image_encoding"] and dropped["dropped_image_encoding"] >= 10, dropped
+        left = [s for d in diags for s in d.status if s.hardware_id == "/follower_left/joint_states"]
+        assert {v.key for v in left[-1].values} >= {"dropped_state_names", "dropped_state_nonfinite"}
 
         client = robot.node.create_client(Trigger, "/reward_node/reset")
         assert client.wait_for_service(timeout_sec=10)
@@ -219,8 +228,12 @@ def test_bad_and_missing_inputs_skip_ticks_and_recover(robot, rclpy_context):
     finally:
         log = stop(node)
     for expected in ("stale", "unsupported Image encoding 'yuv422'", "joints ['gripper'] missing",
-                     "non-finite joint positions", "is back", "progress reset"):
+                     "non-finite joint positions", "is back", "progress reset",
+                     "every message dropped (image_encoding); skipping ticks until it recovers"):
         assert expected in log, f"{expected!r} not logged:\n{log}"
+    for topic, kind in (("/cam_high/camera/color/image_rect_raw", "image_encoding"),
+                        ("/follower_left/joint_states", "state_names"), ("/follower_right/joint_states", "state_nonfinite")):
+        assert log.count(f"dropping malformed messages on {topic} ({kind})") == 1, log  # once, not per message
     ticks_status = [s for d in diags for s in d.status if s.name.endswith(": ticks")]
     assert ticks_status and int(next(v.value for v in ticks_status[-1].values if v.key == "skipped")) >= 4
 
