@@ -1,0 +1,109 @@
+"""Live fuzz bench: reward_node beside a CPU hog, fed a sample bag (its high camera as raw Images, the wrist
+cameras compressed) over DDS with /clock, played over and over for `--duration` seconds, with malformed
+messages of every kind mixed into every topic they apply to (bench/live_fuzz_publisher.py). Each play
+restarts the bag's clock, so the node starts a new episode, and every play's ticks must equal
+`arm annotate --mode causal` of the clean bag. test/nodes/test_live_fuzz.py is the one-play version
+(the same code: arm_ros.testing.fuzz).
+
+Prints, per kind: messages sent, counted by the node (/diagnostics dropped_<kind>) and its log lines
+about them (one per topic and kind); then the run: good messages sent, crashes, stalls (gaps between
+two rewards of a play longer than 2 periods), ticks published / expected / equal to offline, the worst
+tick latency (/diagnostics) and the node's RSS 10 % into the run and at its end. Exits 1 if any of it
+is wrong.
+
+    .venv/bin/python bench/live_fuzz_bench.py --duration 600
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+from arm_ros.testing.dds import claim_domain
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(claim_domain()))  # not a test session's
+
+from arm_ros.core.messages import KINDS  # noqa: E402
+from arm_ros.core.presets import load_preset  # noqa: E402
+from arm_ros.core.time import NS  # noqa: E402
+from arm_ros.testing.fuzz import Verdict, judge, offline_annotation, run_live_fuzz, with_raw_camera  # noqa: E402
+from arm_ros.testing.load import cpu_hog  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+HIGH = "/cam_high/camera/color/image_rect_raw"
+PLAY_EXTRA_S = 2.5  # the publisher holds the clock at each play's start and end this long in all
+
+
+def kind_rows(v: Verdict) -> list[str]:
+    sent, counted, logged, topics = Counter(), Counter(), Counter(), Counter()
+    for (topic, kind), n in v.sent.items():
+        sent[kind] += n
+        topics[kind] += 1
+    for (topic, kind), n in v.counted.items():
+        counted[kind] += n
+    for (topic, kind), n in v.logged.items():
+        logged[kind] += n
+    rows = ["| kind | topics | sent | counted by the node | log lines |", "|---|---:|---:|---:|---:|"]
+    rows += [f"| {k} | {topics[k]} | {sent[k]} | {counted[k]} | {logged[k]} |" for k in KINDS if sent[k] or counted[k]]
+    return rows
+
+
+def run_rows(v: Verdict, wall_s: float, alive: bool, rss: list[float], good: int, bad: int) -> list[str]:
+    start = rss[len(rss) // 10] if rss else float("nan")
+    end = rss[-1] if rss else float("nan")
+    return ["| measure | value |", "|---|---|",
+            f"| duration | {wall_s:.0f} s wall, {v.plays} plays of the bag |",
+            f"| messages sent | {good} good, {bad} bad |",
+            f"| crashes | {0 if alive else 1} |",
+            f"| stalls (gaps > 2 periods) | {v.stalls} (worst gap {v.worst_gap_s:.2f} s) |",
+            f"| ticks published / expected | {v.ticks_published} / {v.ticks_expected} |",
+            f"| ticks equal to offline | {v.ticks_equal} |",
+            f"| worst tick latency | {v.worst_latency_s:.3f} s |",
+            f"| node RSS start / end | {start:.0f} / {end:.0f} MB |"]
+
+
+def failures(v: Verdict, alive: bool) -> list[str]:
+    wrong = [] if alive else ["the node died"]
+    wrong += [] if v.ticks_published == v.ticks_expected == v.ticks_equal else [f"ticks: {v.unequal}"]
+    wrong += [] if v.stalls == 0 else [f"{v.stalls} stalls"]
+    wrong += [] if v.counted == v.sent else ["counts differ: " + str({k: (v.sent.get(k), v.counted.get(k))
+                                                                     for k in v.sent | v.counted
+                                                                     if v.sent.get(k) != v.counted.get(k)})]
+    wrong += [] if set(v.logged.values()) == {1} else ["log lines: " + str({k: n for k, n in v.logged.items() if n != 1})]
+    return wrong
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=600.0, help="s of playing (default: 600)")
+    parser.add_argument("--bag", type=Path, default=HERE.parent / "bags" / "episode_0901_drop")
+    parser.add_argument("--per-kind", type=int, default=3, help="bad messages of each kind per topic and play")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-hog", action="store_true", help="without the CPU hog beside the node")
+    args = parser.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="live_fuzz_"))
+    clean = with_raw_camera(args.bag, work / "clean", HIGH)
+    offline = offline_annotation(clean, work, load_preset("trossen_aloha"))
+    play_s = (offline.tick_ns[-1] - offline.tick_ns[0]) / NS + 1 + PLAY_EXTRA_S
+    plays = max(1, round(args.duration / play_s))
+    print(f"{plays} plays of {args.bag.name} ({play_s:.1f} s each), {args.per_kind} bad messages per kind, topic and "
+          f"play; work in {work}", flush=True)
+    with contextlib.nullcontext() if args.no_hog else cpu_hog(bound_s=args.duration + 600):
+        run = run_live_fuzz(clean, work, HERE / "live_fuzz_publisher.py", plays=plays, per_kind=args.per_kind,
+                            seed=args.seed, timeout_s=args.duration * 1.5 + 180)
+    v = judge(run, offline)
+    print("\n".join(kind_rows(v)) + "\n")
+    print("\n".join(run_rows(v, run.wall_s, run.alive, run.rss_mb, sum(v.good_sent.values()), sum(v.sent.values()))))
+    wrong = failures(v, run.alive)
+    for line in wrong:
+        print(f"FAILED: {line}", file=sys.stderr)
+    return 1 if wrong else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
