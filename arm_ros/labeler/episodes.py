@@ -5,9 +5,15 @@ encoder's image size), so a label typed for interval i is about exactly the two 
 trained on, and the file's `tick_ns` are the sampler's ticks, which `arm train` checks. Labels are
 written with `core.labels.write_labels` (source "human") to `<bag>.labels.json` beside the bag,
 where `labels_path()` finds them; the bag itself is only read.
+
+Each episode's revision is the sha256 of its labels file ("absent" without one): a save names the
+revision it changed and is refused with the current labels when the file moved on since (another tab,
+or another program writing the file), so nobody's labels are silently lost. Locks are per episode: a
+save never waits behind a frame request re-decoding an evicted bag.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 from collections import OrderedDict
@@ -36,7 +42,7 @@ log = logging.getLogger("arm_ros.labeler")
 
 DEFAULT_IMAGE_SIZE = (96, 72)  # `arm train`'s cnn input size: what a model trained on these labels sees
 MODES = ("mimo", "causal")
-LABEL_VALUES = (-1, 0, 1, None)
+ABSENT = "absent"  # the revision of an episode without a labels file
 STEPS_IN_MEMORY = 3  # decoded episodes kept for serving frames; others are re-read from the step cache
 
 
@@ -71,21 +77,56 @@ class LabelEpisode:
         return sum(v is not None for v in self.labels)
 
 
+def revision(path: Path) -> str:
+    """A labels file's revision: the sha256 of its bytes, so a change by any program is seen."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return ABSENT
+
+
+class Conflict(Exception):
+    """A save against a revision that is not the file's: the caller gets the labels the file holds now."""
+
+    def __init__(self, why: str, labels: list[int | None], success: bool, etag: str) -> None:
+        super().__init__(why)
+        self.labels, self.success, self.etag = labels, success, etag
+
+
+def _on_disk(episode: LabelEpisode) -> tuple[list[int | None], bool, str]:
+    """The labels, success and revision of the episode's labels file as it is now (a fresh episode's when
+    there is none), after checking the file is a person's labels of these ticks."""
+    for _ in range(3):  # read again if another program replaced the file while it was being read
+        etag = revision(episode.dest)
+        if etag == ABSENT:
+            return [None] * len(episode.labels), _first_success(episode), ABSENT
+        old: EpisodeLabels = load_labels(episode.dest)
+        if old.source != "human":
+            raise ArmError(f"{episode.dest}: holds {old.source!r} labels, not a person's; move it away to label "
+                           "this bag by hand")
+        if len(old.tick_ns) != len(episode.tick_ns) or (old.tick_ns != episode.tick_ns).any():
+            raise ArmError(f"{episode.dest}: tick times do not match the bag's {len(episode.tick_ns)} ticks "
+                           "(labels made with other sampling settings? pass the same --preset/--rate-hz/--max-age)")
+        if revision(episode.dest) == etag:
+            return [None if v == EpisodeLabels.UNLABELLED else int(v) for v in old.labels], old.success, etag
+    raise ArmError(f"{episode.dest}: changes faster than it can be read; stop the other program writing it")
+
+
+def _first_success(episode: LabelEpisode) -> bool:
+    """The success flag before anyone labelled: the model's, when it gave suggestions."""
+    return bool(episode.suggestion.success) if episode.suggestion is not None else False
+
+
 def _resume(episode: LabelEpisode) -> None:
     """Take the labels and success of an existing `<bag>.labels.json`, after checking it is ours to extend."""
-    if not episode.dest.is_file():
-        return
-    old: EpisodeLabels = load_labels(episode.dest)
-    if old.source != "human":
-        raise ArmError(f"{episode.dest}: holds {old.source!r} labels, not a person's; move it away to label "
-                       "this bag by hand")
-    if len(old.tick_ns) != len(episode.tick_ns) or (old.tick_ns != episode.tick_ns).any():
-        raise ArmError(f"{episode.dest}: tick times do not match the bag's {len(episode.tick_ns)} ticks "
-                       "(labels made with other sampling settings? pass the same --preset/--rate-hz/--max-age)")
-    if old.progress is not None:
+    episode.labels, episode.success, etag = _on_disk(episode)
+    if etag != ABSENT and load_labels(episode.dest).progress is not None:
         log.warning("%s: has a progress array, which saving from the labelling page will drop", episode.dest)
-    episode.labels = [None if v == EpisodeLabels.UNLABELLED else int(v) for v in old.labels]
-    episode.success = old.success
+
+
+def _valid_label(v: object) -> bool:
+    """Exactly the JSON integers -1, 0, 1 or null: not 1.0, -0.0 or true (which Python equates with them)."""
+    return v is None or (type(v) is int and v in (-1, 0, 1))
 
 
 class LabelSession:
@@ -96,7 +137,8 @@ class LabelSession:
         self.episodes, self.preset, self.sampling = episodes, preset, sampling
         self.image_size, self.cache_dir, self.model_id = image_size, cache_dir, model_id
         self._steps: OrderedDict[int, EpisodeSteps] = OrderedDict()
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # held only for a moment: _steps and _locks, never across disk or decoding
+        self._locks: dict[tuple[str, int], threading.Lock] = {}
 
     @classmethod
     def open(cls, paths: Sequence[str | Path], preset: Preset, sampling: Sampling, *,
@@ -143,34 +185,67 @@ class LabelSession:
             raise KeyError(index)
         return self.episodes[index]
 
+    def _lock_of(self, what: str, index: int) -> threading.Lock:
+        """The lock of one episode's loading ("load") or saving ("save"): other episodes and the other
+        kind of request go on meanwhile."""
+        with self._lock:
+            return self._locks.setdefault((what, index), threading.Lock())
+
+    def _steps_of(self, index: int) -> EpisodeSteps:
+        """The episode's decoded steps: from memory, else re-read (the step cache, or the bag) outside the
+        session's lock, once however many frame requests ask for it meanwhile."""
+        with self._lock:
+            steps = self._steps.get(index)
+        if steps is None:
+            with self._lock_of("load", index):
+                with self._lock:
+                    steps = self._steps.get(index)
+                if steps is None:
+                    episode = self.episodes[index]
+                    steps = read_steps(episode.bag, self.preset, self.image_size, self.sampling,
+                                       cache_dir=self.cache_dir)
+        with self._lock:
+            self._remember(index, steps)
+        return steps
+
     def frame_png(self, index: int, tick: int, camera: str) -> bytes:
         """One camera frame of one tick, exactly as the encoder gets it, as PNG (lossless)."""
         episode = self.episode(index)
         if camera not in CAMERAS or not 0 <= tick < len(episode.tick_ns):
             raise KeyError((tick, camera))
-        with self._lock:
-            steps = self._steps.get(index)
-            if steps is None:
-                steps = read_steps(episode.bag, self.preset, self.image_size, self.sampling, cache_dir=self.cache_dir)
-            self._remember(index, steps)
-        return encode_png(steps.images[tick, CAMERAS.index(camera)])
+        return encode_png(self._steps_of(index).images[tick, CAMERAS.index(camera)])
 
-    def save(self, index: int, labels: list, success: object) -> LabelEpisode:
-        """Validate what the page sent and write it atomically; ValueError or TypeError says what is wrong."""
+    def current(self, index: int) -> tuple[list[int | None], bool, str]:
+        """The episode's labels, success and revision as its file holds them now (another program may
+        have written it since); remembered for the episode list."""
+        episode = self.episode(index)
+        with self._lock_of("save", index):
+            episode.labels, episode.success, etag = _on_disk(episode)
+        return episode.labels, episode.success, etag
+
+    def save(self, index: int, labels: object, success: object, if_match: str | None) -> tuple[LabelEpisode, str]:
+        """Validate what the page sent and write it atomically if the file is still at revision `if_match`;
+        returns the episode and its new revision. ValueError or TypeError says what is wrong with the
+        labels, Conflict what the file holds instead."""
         episode = self.episode(index)
         if not isinstance(success, bool) or not isinstance(labels, list):
             raise TypeError("expected {\"labels\": [-1|0|1|null, ...], \"success\": true|false}")
         if len(labels) != len(episode.labels):
             raise ValueError(f"{len(labels)} labels for {len(episode.labels)} intervals")
-        if any(isinstance(v, bool) or v not in LABEL_VALUES for v in labels):
-            raise ValueError("labels must be -1, 0, 1 or null")
+        if not all(map(_valid_label, labels)):
+            raise ValueError("labels must be -1, 0, 1 or null (JSON integers)")
         locked = [i for i, v in enumerate(labels) if v is not None and not episode.labelable[i]]
         if locked:
             raise ValueError(f"intervals {locked} touch a skipped tick and cannot be labelled")
-        with self._lock:
+        with self._lock_of("save", index):
+            theirs, their_success, etag = _on_disk(episode)
+            if if_match != etag:
+                why = ("no If-Match: say which revision of the labels this save changes" if if_match is None else
+                       f"{episode.dest} changed since it was loaded (another tab or program saved it)")
+                raise Conflict(why, theirs, their_success, etag)
             write_labels(episode.dest, episode.name, episode.tick_ns, labels, success, "human")
             episode.labels, episode.success = list(labels), success
-        return episode
+            return episode, revision(episode.dest)
 
 
 def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | None) -> EpisodeAnnotation:
@@ -217,9 +292,10 @@ def summary_json(session: LabelSession) -> list[dict]:
 def episode_json(session: LabelSession, index: int) -> dict:
     """Everything the page draws for one episode; tick times go as seconds (ns overflow JS numbers)."""
     e = session.episode(index)
+    labels, success, etag = session.current(index)
     return {"index": index, "name": e.name, "bag": str(e.bag), "dest": str(e.dest), "key": e.key,
             "t_s": [round(float(t - e.tick_ns[0]) / NS, 3) for t in e.tick_ns], "valid": e.valid.tolist(),
             "labelable": e.labelable.tolist(), "state": [_finite(s, 3) for s in e.state],
-            "joint_names": joint_names(session.preset), "labels": e.labels, "success": e.success,
+            "joint_names": joint_names(session.preset), "labels": labels, "success": success, "etag": etag,
             "warnings": e.warnings, "cameras": list(CAMERAS), "image_size": list(session.image_size),
             "rate_hz": session.sampling.rate_hz, "model": session.model_id, "suggestion": suggestion_json(e)}

@@ -5,11 +5,6 @@ A real uvicorn server on a free port of 127.0.0.1 over a copy of a sample bag, q
 from __future__ import annotations
 
 import json
-import shutil
-import threading
-import urllib.error
-import urllib.request
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,53 +15,16 @@ from arm_ros.core.labels import labels_path, load_labels, write_labels
 from arm_ros.core.presets import CAMERAS
 from arm_ros.core.sampling import Sampling
 from arm_ros.labeler.episodes import DEFAULT_IMAGE_SIZE, LabelSession, labels_dest
-from arm_ros.labeler.server import listen, make_app, url
+from arm_ros.labeler.server import listen
 from arm_ros.pipeline.cache import read_steps
-
-ROOT = Path(__file__).resolve().parents[2]
-BAG = ROOT / "bags" / "episode_0901_drop"
-TOKEN = "test-token"
+from labelkit import BAG, TOKEN, call
 
 
-@pytest.fixture()
-def bag(tmp_path):
-    dest = tmp_path / "bags" / BAG.name
-    shutil.copytree(BAG, dest)
-    return dest
-
-
-@pytest.fixture()
-def serve():
-    """serve(session) -> base URL; the server stops at the end of the test."""
-    import uvicorn
-
-    servers = []
-
-    def start(session: LabelSession) -> str:
-        sock = listen("127.0.0.1", 0)
-        server = uvicorn.Server(uvicorn.Config(make_app(session, TOKEN), log_level="warning", lifespan="off"))
-        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-        thread.start()
-        servers.append((server, thread))
-        return url(sock, "127.0.0.1", TOKEN).split("/?")[0]
-
-    yield start
-    for server, thread in servers:
-        server.should_exit = True
-        thread.join(timeout=10)
-
-
-def _request(address: str, method: str = "GET", body: object = None, token: str | None = TOKEN) -> tuple[int, bytes]:
-    """(status, body) of one request; waits for the server thread to be listening (the socket already is)."""
-    sep = "&" if "?" in address else "?"
-    req = urllib.request.Request(address + (f"{sep}token={token}" if token else ""), method=method,
-                                 data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as e:
-        return e.code, e.read()
+def _request(address: str, method: str = "GET", body: object = None, token: str | None = TOKEN,
+             etag: str | None = None) -> tuple[int, bytes]:
+    """(status, body) of one request, the token where the page puts it (labelkit.call)."""
+    r = call(address, method, body, token=token, headers={"If-Match": f'"{etag}"'} if etag else None)
+    return r.status, r.body
 
 
 def test_token_frames_save_and_resume(trossen, bag, serve, tmp_path):
@@ -100,7 +58,8 @@ def test_token_frames_save_and_resume(trossen, bag, serve, tmp_path):
     assert not dest.exists()
 
     typed = [1, 1, None, 0, -1] + [None] * 8
-    status, text = _request(base + "/api/episodes/0/labels", "PUT", {"labels": typed, "success": True})
+    status, text = _request(base + "/api/episodes/0/labels", "PUT", {"labels": typed, "success": True},
+                            etag=detail["etag"])
     assert status == 200 and json.loads(text)["labelled"] == 4
     saved = load_labels(dest)
     assert labels_path(bag) == dest and saved.source == "human" and saved.success

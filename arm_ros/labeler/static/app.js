@@ -1,6 +1,8 @@
 // arm label: the labelling page. Keyboard first; every change is saved at once (PUT, one at a time).
 // Labels belong to intervals (tick i, tick i+1]; the server knows the tick times, the page sends only
-// the labels and the success flag.
+// the labels and the success flag. Reads carry the token in the URL, saves in the X-Arm-Token header
+// with the revision they change (If-Match: the episode's etag); a 409 means the file changed elsewhere
+// (another tab or program), and the person chooses in a dialog: take theirs, keep mine, or merge.
 "use strict";
 
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
@@ -21,6 +23,7 @@ let anchor = null;           // range selection anchor (interval index) or null
 const undoStacks = new Map(); // episode index -> [{labels, success, cursor}]
 const dirty = new Map();     // episode index -> body not yet saved
 let saving = false;
+let conflict = null;         // {index, theirs: {labels, success, etag}} while the conflict dialog is open
 const tally = { count: 0, first: null }; // labels given since the page opened
 
 function withToken(path) {
@@ -128,8 +131,8 @@ function say(text) {
 
 // ---- saving --------------------------------------------------------------------------------------
 
-function queueSave() {
-  dirty.set(ep.index, { labels: ep.labels.slice(), success: ep.success });
+function queueSave(state = ep) {
+  dirty.set(state.index, { labels: state.labels.slice(), success: state.success });
   flush();
 }
 
@@ -139,18 +142,27 @@ function setStatus(state, text) {
   s.textContent = text;
 }
 
+function put(index, body) {
+  return fetch(`/api/episodes/${index}/labels`, {
+    method: "PUT", body: JSON.stringify(body),
+    headers: { "Content-Type": "application/json", "X-Arm-Token": TOKEN, "If-Match": `"${opened.get(index).etag}"` },
+  }).catch((err) => ({ ok: false, status: 0, text: async () => String(err) }));
+}
+
 async function flush() {
   // one loop at a time, so saves reach the server in the order they were made
-  if (saving) return;
+  if (saving || conflict) return;
   saving = true;
   try {
     while (dirty.size) {
       const [index, body] = dirty.entries().next().value;
       dirty.delete(index);
       setStatus("saving", "saving\u2026");
-      const r = await fetch(withToken(`/api/episodes/${index}/labels`), {
-        method: "PUT", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
-      }).catch((err) => ({ ok: false, status: 0, text: async () => String(err) }));
+      const r = await put(index, body);
+      if (r.status === 409) {
+        showConflict(index, await r.json());
+        return setStatus("error", "not saved: changed elsewhere; choose what to keep");
+      }
       if (!r.ok) {
         const why = await r.text();
         if (r.status === 0 || r.status >= 500) {  // the server or the disk: keep it and try again
@@ -160,6 +172,7 @@ async function flush() {
         return setStatus("error", `not saved (${r.status || "no connection"}): ${why}`);
       }
       const res = await r.json();
+      Object.assign(opened.get(index), { etag: res.etag, base: body });
       Object.assign(summaries[index], { labelled: res.labelled, success: res.success });
       renderEpisodeList();
     }
@@ -167,6 +180,65 @@ async function flush() {
   } finally {
     saving = false;
   }
+}
+
+// ---- a save refused with 409: the labels file changed since this page loaded it ------------------
+
+function changedByMe(state) {
+  // intervals (and the success flag) this page changed since the server last confirmed them
+  return { labels: state.labels.map((v, i) => v !== state.base.labels[i]), success: state.success !== state.base.success };
+}
+
+function showConflict(index, theirs) {
+  conflict = { index, theirs };
+  const state = opened.get(index);
+  const mine = changedByMe(state);
+  const differ = state.labels.filter((v, i) => v !== theirs.labels[i]).length;
+  $("conflict-text").textContent = `${summaries[index].name}: the labels file was saved elsewhere (another tab or ` +
+    `program) since this page loaded it. ${differ} of ${state.labels.length} intervals differ; you changed ` +
+    `${mine.labels.filter(Boolean).length} of them since loading.`;
+  $("conflict").showModal();
+  $("conflict-merge").focus();
+}
+
+function resolveConflict(choice) {
+  if (!conflict) return;
+  const { index, theirs } = conflict;
+  const state = opened.get(index);
+  const mine = changedByMe(state);
+  const taken = { labels: theirs.labels.slice(), success: theirs.success };
+  if (choice === "merge") {
+    state.labels = state.labels.map((v, i) => (mine.labels[i] ? v : theirs.labels[i]));
+    state.success = mine.success ? state.success : theirs.success;
+  } else if (choice === "reload") {
+    Object.assign(state, { labels: taken.labels.slice(), success: taken.success });
+  }
+  Object.assign(state, { etag: theirs.etag, base: taken });
+  summaries[index].labelled = state.labels.filter((v) => v !== null).length;
+  conflict = null;
+  $("conflict").close();
+  say({ merge: "merged: yours where you labelled, theirs elsewhere", reload: "took the labels saved elsewhere",
+        overwrite: "kept yours over the labels saved elsewhere" }[choice]);
+  if (choice === "reload") setStatus("saved", "reloaded");
+  else queueSave(state);
+  flush();
+  if (ep) render();
+}
+
+function onConflictKey(e) {
+  const choice = { m: "merge", r: "reload", o: "overwrite" }[e.key.toLowerCase()];
+  if (!choice) return;
+  e.preventDefault();
+  e.stopPropagation();
+  resolveConflict(choice);
+}
+
+function setupConflictDialog() {
+  const box = $("conflict");
+  box.addEventListener("keydown", onConflictKey);
+  box.addEventListener("cancel", (e) => e.preventDefault());  // Escape: a choice is needed
+  box.addEventListener("close", () => { if (conflict) box.showModal(); });
+  box.querySelectorAll("button[data-choice]").forEach((b) => b.addEventListener("click", () => resolveConflict(b.dataset.choice)));
 }
 
 // ---- rendering -----------------------------------------------------------------------------------
@@ -394,7 +466,11 @@ function prefetch() {
 // ---- start ---------------------------------------------------------------------------------------
 
 async function openEpisode(index) {
-  if (!opened.has(index)) opened.set(index, await getJson(`/api/episodes/${index}`));
+  if (!opened.has(index)) {
+    const loaded = await getJson(`/api/episodes/${index}`);
+    loaded.base = { labels: loaded.labels.slice(), success: loaded.success };  // as the server has them
+    opened.set(index, loaded);
+  }
   ep = opened.get(index);
   const first = ep.labels.findIndex((v, i) => v === null && ep.labelable[i]);
   cursor = first < 0 ? 0 : first;
@@ -406,7 +482,7 @@ async function openEpisode(index) {
 }
 
 function onKey(e) {
-  if (!ep || e.ctrlKey || e.metaKey || e.altKey) return;
+  if (!ep || conflict || e.ctrlKey || e.metaKey || e.altKey) return;
   const k = e.key;
   if (k in KEY_LABELS) applyLabel(KEY_LABELS[k]);
   else if (k === "ArrowRight" || k === "ArrowLeft") move(k === "ArrowRight" ? 1 : -1, e.shiftKey);
@@ -427,6 +503,7 @@ async function start() {
   const unfinished = summaries.findIndex((s) => s.labelled < s.labelable);
   const index = location.hash && fromHash >= 0 && fromHash < summaries.length ? fromHash : Math.max(0, unfinished);
   document.addEventListener("keydown", onKey);
+  setupConflictDialog();
   $("success").addEventListener("click", () => ep && toggleSuccess());
   window.addEventListener("resize", () => ep && render());
   window.addEventListener("beforeunload", (e) => { if (dirty.size || saving) e.preventDefault(); });

@@ -1,0 +1,47 @@
+"""Helpers of the labeller's server tests: one HTTP request as the page (or an attacker) sends it."""
+from __future__ import annotations
+
+import json
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+BAG = ROOT / "bags" / "episode_0901_drop"  # 14 ticks: 13 intervals
+TOKEN = "test-token"
+
+
+@dataclass
+class Reply:
+    status: int
+    headers: dict[str, str]
+    body: bytes
+
+    def json(self) -> dict:
+        return json.loads(self.body)
+
+
+def call(address: str, method: str = "GET", body: object = None, *, token: str | None = TOKEN,
+         headers: dict[str, str] | None = None, data: bytes | None = None, timeout: float = 30) -> Reply:
+    """One request. The token goes where the page puts it: in the URL on a read, in X-Arm-Token on a write."""
+    write = method not in ("GET", "HEAD")
+    sent = {"Content-Type": "application/json", **({"X-Arm-Token": token} if write and token else {}),
+            **(headers or {})}
+    if token and not write:
+        address += ("&" if "?" in address else "?") + f"token={token}"
+    payload = data if data is not None else None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(address, method=method, data=payload, headers=sent)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return Reply(r.status, {k.lower(): v for k, v in r.headers.items()}, r.read())
+    except urllib.error.HTTPError as e:
+        return Reply(e.code, {k.lower(): v for k, v in e.headers.items()}, e.read())
+
+
+def put_labels(base: str, index: int, labels: list, success: bool, etag: str | None, *,
+               headers: dict[str, str] | None = None, **kw) -> Reply:
+    """Save as the page does: with the revision it last saw in If-Match."""
+    sent = {**({"If-Match": f'"{etag}"'} if etag is not None else {}), **(headers or {})}
+    return call(f"{base}/api/episodes/{index}/labels", "PUT", {"labels": labels, "success": success},
+                headers=sent, **kw)
