@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--val-split", type=float, default=0.0, metavar="FRACTION",
                     help="hold out the last FRACTION of the training bags (by name) when --val is not given")
     tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue an interrupted run from OUT.resume/ (its state after the last finished epoch; "
+                         "without one, start afresh): the checkpoint equals an uninterrupted run's")
     add_sampling_args(tr, rate_default=1.0)
     tr.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT_RECIPE,
                     help="defaults for the flags below marked (recipe): cold-start (tens of episodes; d 128, "
@@ -157,8 +160,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from arm_ros.core.presets import load_preset
     from arm_ros.training.dataset import label_summary, load_episodes
+    from arm_ros.training.resume import check_start
     from arm_ros.training.train import train
 
+    if args.stage_baseline and args.resume:
+        raise ArmError("--resume continues ARM training; the stage baseline (--stage-baseline) starts afresh")
+    check_start(args.out, args.resume)  # before the bags are read: a refusal costs nothing
     if args.threads:
         torch.set_num_threads(args.threads)
     preset, recipe = load_preset(args.preset), recipe_values(args)
@@ -178,7 +185,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         train_stage(train_eps, cfg, tc, args.out, log=log, cache_dir=args.cache)
     else:
-        result = train(train_eps, val_eps, cfg, tc, args.out, log=log, cache_dir=args.cache)
+        result = train(train_eps, val_eps, cfg, tc, args.out, log=log, cache_dir=args.cache, resume=args.resume)
         steps = max(1, result.optimizer_steps)
         log(f"{result.optimizer_steps} optimizer steps in {result.seconds:.1f} s wall, {result.cpu_seconds:.1f} s CPU "
             f"({1000 * result.seconds / steps:.0f} ms wall, {1000 * result.cpu_seconds / steps:.0f} ms CPU per step)")

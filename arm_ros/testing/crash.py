@@ -34,7 +34,7 @@ import numpy as np
 
 KILL_ENV = "ARM_CRASH_KILL_AT_WRITE"  # in the child: SIGKILL itself at this atomic write (1-based)
 RECORD_ENV = "ARM_CRASH_RECORD"  # in the child: append each atomic write's path to this file
-PRELOAD = ["torch", "arm_ros.cli.main", "arm_ros.pipeline.annotate", "arm_ros.training.train", "arm_ros.io.plots"]
+PRELOAD = ["torch", "torch._dynamo", "arm_ros.cli.main", "arm_ros.pipeline.annotate", "arm_ros.training.train", "arm_ros.io.plots"]  # torch._dynamo: AdamW imports it on first use (5 s)
 TIMING_KEYS = frozenset({"seconds", "ms_per_step", "cpu_ms_per_step"})  # wall-clock fields of a history row
 
 
@@ -157,21 +157,23 @@ def run_to_end(launch: Launcher, argv: Sequence[str], log: Path, env: dict[str, 
     return code, time.monotonic() - t0
 
 
-def run_until(launch: Launcher, argv: Sequence[str], log: Path, moment: Moment, timeout: float = 600) -> int | None:
-    """Run until `moment` and SIGKILL it then; None if it was killed, else its exit code (it finished first)."""
+def run_until(launch: Launcher, argv: Sequence[str], log: Path, moment: Moment,
+              timeout: float = 600) -> tuple[int | None, float]:
+    """Run until `moment` and SIGKILL it then: (None if it was killed, else its exit code, the seconds it ran)."""
     env = {KILL_ENV: str(moment.write)} if moment.write is not None else {}
+    t0 = time.monotonic()
     run = launch(argv, log, env)
     if moment.write is not None:
         code = run.wait(timeout)
-        return None if code == -signal.SIGKILL else code
-    deadline = time.monotonic() + moment.seconds
+        return (None if code == -signal.SIGKILL else code), time.monotonic() - t0
+    deadline = t0 + moment.seconds
     while run.poll() is None and time.monotonic() < deadline:
         time.sleep(min(0.005, max(0.0, deadline - time.monotonic())))
     if run.poll() is None:
         run.kill()
-        run.wait(timeout)
-        return None
-    return run.wait(timeout)
+        code = run.wait(timeout)  # it may have finished just before the signal
+        return (None if code == -signal.SIGKILL else code), time.monotonic() - t0
+    return run.wait(timeout), time.monotonic() - t0
 
 
 def record_writes(launch: Launcher, argv: Sequence[str], log: Path, record: Path) -> tuple[list[str], float]:
@@ -187,7 +189,7 @@ def kill_sequences(launch: Launcher, argv: Sequence[str], reset: Callable[[], No
                    moments: list[Moment], log: Path, seconds: float, seed: int = 0) -> CrashReport:
     """Kill `argv` at each of `moments` in sequences (module docstring): `reset` empties the outputs
     before each sequence, `check` lists how the outputs differ from the clean run's after it. A time
-    moment that a run from an empty output outlives is drawn again (over the clean run's `seconds`)."""
+    moment that a run from an empty output outlives is drawn again, over that run's length."""
     rng, report, t0 = random.Random(seed), CrashReport(clean_s=seconds), time.monotonic()
     pending = list(moments)
     while pending:
@@ -198,15 +200,15 @@ def kill_sequences(launch: Launcher, argv: Sequence[str], reset: Callable[[], No
             moment = pending[0]
             if moment.write is not None and not fresh:
                 break  # a write moment counts writes from an empty output: it starts the next sequence
-            code = run_until(launch, argv, log, moment)
+            code, ran = run_until(launch, argv, log, moment)
             report.runs += 1
             if code is not None:  # finished before the moment
                 if code != 0:
                     report.differences.append(f"a run exited {code} (see {log})")
                     return report
                 report.log.append(f"  finished before {moment}")
-                if fresh:  # even a run from an empty output was shorter: draw the moment again
-                    pending[0] = Moment(seconds=rng.uniform(0, seconds))
+                if fresh:  # a clean run, shorter than the one measured (a busier machine then): draw again
+                    pending[0] = Moment(seconds=rng.uniform(0, ran))
                 finished = True
                 break
             pending.pop(0)
@@ -231,15 +233,19 @@ def kill_sequences(launch: Launcher, argv: Sequence[str], reset: Callable[[], No
     return report
 
 
-def plan(writes: Sequence[str], must: Sequence[str], n: int, seconds: float, seed: int = 0) -> list[Moment]:
-    """`n` moments: the first write whose destination contains each of `must`, then times drawn
-    uniformly over `seconds` (seeded)."""
-    rng, out = random.Random(seed), []
-    for key in must:
-        index = next((i for i, w in enumerate(writes) if key in w), None)
-        if index is None:
-            raise ValueError(f"no write matches {key!r}: {writes}")
-        out.append(Moment(write=index + 1, what=writes[index]))
+def write_index(writes: Sequence[str], key: str, occurrence: int = 0) -> int:
+    """The index of the `occurrence`-th write (-1: the last) whose destination contains `key`."""
+    found = [i for i, w in enumerate(writes) if key in w]
+    if not found:
+        raise ValueError(f"no write matches {key!r}: {writes}")
+    return found[occurrence]
+
+
+def plan(writes: Sequence[str], inside: Sequence[int], n: int, seconds: float, seed: int = 0) -> list[Moment]:
+    """`n` moments: inside each write of `inside` (indexes into `writes`, a clean run's), then times
+    drawn uniformly over `seconds` (seeded)."""
+    rng = random.Random(seed)
+    out = [Moment(write=i + 1, what=writes[i]) for i in inside]
     return out + [Moment(seconds=rng.uniform(0, seconds)) for _ in range(n - len(out))]
 
 

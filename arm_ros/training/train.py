@@ -34,8 +34,9 @@ from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE, arm_loss
 from arm_ros.model.network import ArmModel
-from arm_ros.pipeline.cache import encode_cached
+from arm_ros.pipeline.cache import clean_cache, encode_cached
 from arm_ros.pipeline.engine import load_engine
+from arm_ros.training import resume as resume_state
 from arm_ros.training.config import TrainConfig
 from arm_ros.training.dataset import Episode, dataset_statistics
 
@@ -265,16 +266,30 @@ def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, 
 
 
 def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out: str | Path,
-          log=print, cache_dir: str | Path | None = None) -> TrainResult:
-    """Train and save the checkpoint with the best held-out loss (the last one without held-out data)."""
+          log=print, cache_dir: str | Path | None = None, resume: bool = False) -> TrainResult:
+    """Train and save the checkpoint with the best held-out loss (the last one without held-out data).
+
+    The state after each epoch goes to `training.resume.resume_dir(out)`, removed at the end; with
+    `resume` a run continues from it (the checkpoint is then the one an uninterrupted run writes),
+    without it an existing state is refused."""
+    resume_state.check_start(out, resume)
+    clean_cache(cache_dir)
     model = prepare(train_eps, val_eps, cfg, tc, cache_dir)
     gen = torch.Generator().manual_seed(tc.seed)
     steps_per_epoch = math.ceil(len(chunks_of(train_eps, cfg.window, tc.chunk)) / chunks_per_batch(tc, cfg.window))
     opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * tc.epochs)
-    result, best = TrainResult(model), math.inf
+    result, best, first = TrainResult(model), math.inf, 0
     meta = {"train_episodes": [str(e.bag) for e in train_eps], "val_episodes": [str(e.bag) for e in val_eps],
             "train": dict(tc.__dict__)}
-    for epoch in range(tc.epochs):
+    run = resume_state.fingerprint(train_eps, val_eps, cfg, tc)
+    state = resume_state.load_state(out, run) if resume else None
+    if state is not None:
+        first, best = _restore(state, model, opt, sched, gen, result)
+        log(f"resuming after epoch {first}/{tc.epochs} from {resume_state.resume_dir(out)}")
+        if state["threads"] != torch.get_num_threads():  # matmul reductions split by thread: last bits differ
+            log(f"note: the run started with {state['threads']} threads and resumes with {torch.get_num_threads()}: "
+                f"pass --threads {state['threads']} for the weights an uninterrupted run gives")
+    for epoch in range(first, tc.epochs):
         losses, seconds, cpu = run_epoch(model, train_eps, tc, opt, sched, gen, f"epoch {epoch + 1}/{tc.epochs}")
         result.optimizer_steps += len(losses)
         result.seconds += seconds
@@ -290,4 +305,27 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
             best = score
             save_checkpoint(model, out, {**meta, "history": result.history})
             result.saved = True
+        resume_state.save_state(out, _state(run, epoch + 1, best, model, opt, sched, gen, result))
+    resume_state.finish(out)
     return result
+
+
+def _state(run: str, epochs_done: int, best: float, model: ArmModel, opt, sched, gen: torch.Generator,
+           result: TrainResult) -> dict:
+    """Everything the next epoch depends on, and what the result reports (training.resume)."""
+    return {"fingerprint": run, "epoch": epochs_done, "best": best, "model": model.trainable_state_dict(),
+            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": resume_state.rng_state(gen),
+            "threads": torch.get_num_threads(),
+            "result": {"history": result.history, "saved": result.saved, "optimizer_steps": result.optimizer_steps,
+                       "seconds": result.seconds, "cpu_seconds": result.cpu_seconds}}
+
+
+def _restore(state: dict, model: ArmModel, opt, sched, gen: torch.Generator, result: TrainResult) -> tuple[int, float]:
+    """Load a saved state into the freshly prepared run; returns (epochs done, best score so far)."""
+    model.load_state_dict(state["model"], strict=False)
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    resume_state.set_rng_state(state["rng"], gen)
+    for key, value in state["result"].items():
+        setattr(result, key, value)
+    return state["epoch"], state["best"]

@@ -51,7 +51,7 @@ def test_annotate_killed_20_times_equals_a_clean_run(tmp_path):
         return (crash.compare_trees(tmp_path / "ref", tmp_path / "out")
                 + crash.compare_trees(tmp_path / "cache", tmp_path / "kcache"))
 
-    moments = crash.plan(writes, INSIDE, KILLS, seconds, seed=25)
+    moments = crash.plan(writes, [crash.write_index(writes, key) for key in INSIDE], KILLS, seconds, seed=25)
     report = crash.kill_sequences(launch, _argv(tmp_path, "out", "kcache"), reset, check, moments, log, seconds,
                                   seed=25)
     print("\n".join(report.log))
