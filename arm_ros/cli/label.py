@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import secrets
+import signal
 
 from arm_ros.cli.common import add_cache_args, add_sampling_args, command, sampling_from, setup_inference
 from arm_ros.core.errors import ArmError
@@ -20,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 keys: + or = progressive, 0 or space stagnant, - regressive, arrows move, shift+arrows select a range
 (then a label key labels all of it), Enter accepts the model's suggestion, Backspace clears, s toggles
-success, u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json beside each bag.""")
+success, u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json beside each bag.
+One arm label per folder of bags: a second one over the same folder stops with the first one's pid.""")
     lb.add_argument("paths", nargs="+", metavar="BAG", help="bag directories, .mcap files, or folders of them")
     lb.add_argument("--model", default=None,
                     help="prefill the model's predictions as suggestions (default: none; frames at --image-size)")
@@ -40,8 +43,10 @@ success, u undoes, n / p next / previous episode. Labels autosave to <bag>.label
 
 def cmd_label(args: argparse.Namespace) -> int:
     from arm_ros.core.presets import load_preset
-    from arm_ros.labeler.episodes import DEFAULT_IMAGE_SIZE, LabelSession
-    from arm_ros.labeler.server import listen, make_app, serve, url
+    from arm_ros.io.discover import find_bags
+    from arm_ros.labeler.episodes import DEFAULT_IMAGE_SIZE, LabelSession, labels_dest
+    from arm_ros.labeler.lock import lock_folders
+    from arm_ros.labeler.server import host_names, listen, make_app, serve, url
 
     if args.model and args.image_size:
         raise ArmError("--image-size: with --model the frames are the model's own size; give one or the other")
@@ -50,14 +55,26 @@ def cmd_label(args: argparse.Namespace) -> int:
     else:
         engine, preset, sampling = None, load_preset(args.preset), sampling_from(args, 1.0)
     sock = listen(args.host, args.port)  # before decoding: a busy port fails at once
-    session = LabelSession.open(args.paths, preset, sampling, image_size=tuple(args.image_size or DEFAULT_IMAGE_SIZE),
-                                cache_dir=args.cache, engine=engine, mode=args.mode)
-    token = secrets.token_urlsafe(16)
-    done = sum(e.labelled() for e in session.episodes)
-    total = sum(int(e.labelable.sum()) for e in session.episodes)
-    print(f"labelling {len(session.episodes)} episode(s), {done}/{total} intervals labelled so far"
-          + (f", suggestions from {session.model_id}" if engine else ""))
-    print(f"open {url(sock, args.host, token)}   (Ctrl+C to stop; labels autosave beside each bag)", flush=True)
-    serve(make_app(session, token), sock)
+    bags = find_bags(args.paths)
+    locks = lock_folders({labels_dest(b).parent for b in bags}, url(sock, args.host, None))  # also before decoding
+    logging.getLogger("arm_ros.labeler.refused").setLevel(logging.WARNING)  # a refused request is news
+    signal.signal(signal.SIGTERM, _exit)  # uvicorn re-raises it once stopped: unwind, so the locks are released
+    try:
+        session = LabelSession.open(bags or args.paths, preset, sampling,
+                                    image_size=tuple(args.image_size or DEFAULT_IMAGE_SIZE),
+                                    cache_dir=args.cache, engine=engine, mode=args.mode)
+        token = secrets.token_urlsafe(16)
+        done = sum(e.labelled() for e in session.episodes)
+        total = sum(int(e.labelable.sum()) for e in session.episodes)
+        print(f"labelling {len(session.episodes)} episode(s), {done}/{total} intervals labelled so far"
+              + (f", suggestions from {session.model_id}" if engine else ""))
+        print(f"open {url(sock, args.host, token)}   (Ctrl+C to stop; labels autosave beside each bag)", flush=True)
+        serve(make_app(session, token, host_names(args.host)), sock)
+    finally:
+        for lock in locks:
+            lock.release()
     return 0
 
+
+def _exit(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)

@@ -5,7 +5,9 @@ recorder was killed before writing it), the storage files directly inside a dire
 recording when they are rosbag2's split files (`<name>_0.mcap`, `<name>_1.mcap`, ...) whose time
 ranges chain, or when their time ranges chain end to start; they are separate bags when no two of
 them chain (e.g. sim episodes that all start at the same instant). Anything in between is refused
-with the list of files found, rather than guessed.
+with the list of files found, rather than guessed. The project's sidecars beside a bag (labels,
+truth, fragment, policy data, arm label's lock), given among PATHs as a shell glob like `dir/*`
+does, are skipped: they belong to a bag, they are not one.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from arm_ros.core.errors import BagError
+from arm_ros.core.labels import SUFFIXES as LABELS_SUFFIXES
 from arm_ros.core.time import NS
 from arm_ros.io.storage import COMPRESSED_SUFFIXES, STORAGE_SUFFIXES, file_span
 
@@ -24,6 +27,10 @@ SPLIT_NAME = re.compile(r"(?P<stem>.+)_(?P<index>\d+)(?P<suffix>\.mcap|\.db3)")
 CHAIN_GAP_NS = NS
 # ... or this much before it (receive times of different topics are stamped by different threads)
 CHAIN_OVERLAP_NS = NS // 10
+# what this project writes beside a bag: core.labels' files, io.fragments' FRAGMENT_SUFFIX (not imported:
+# fragments imports this module), sim.record's policy data; and labeler.lock's LOCK_NAME
+SIDECAR_SUFFIXES = (*LABELS_SUFFIXES, ".fragment.json", ".policy.npz")
+SIDECAR_NAMES = (".arm-label.lock",)
 
 
 def bag_name(path: Path) -> str:
@@ -121,6 +128,8 @@ def find_bags(paths: Iterable[str | Path]) -> list[Path]:
     for p in map(Path, paths):
         if not p.exists():
             raise BagError(f"{p}: no such file or directory")
+        if p.is_file() and (p.name.endswith(SIDECAR_SUFFIXES) or p.name in SIDECAR_NAMES):
+            continue  # a bag's sidecar, given by a glob over the bags' folder
         if p.is_file():
             found.append(_file_bag(p))
         elif (p / METADATA).is_file():

@@ -310,3 +310,20 @@ def test_states_of_a_split_recording_match_the_source_exactly(tmp_path, episode,
     whole, _ = read(episode, trossen)
     assert [t[0] for t in split] == [t[0] for t in whole]
     assert np.allclose([t[2] for t in split], [t[2] for t in whole])
+
+
+# -- sidecars picked up by a shell glob (`arm label dir/*`) ----------------------------------------------
+def test_sidecars_given_explicitly_are_skipped(tmp_path, episode):
+    """`dir/*` expands to the bags and the project's sidecars beside them: the sidecars are not bags, and
+    not errors either; any other file still is."""
+    samples = sorted((ROOT / "bags").glob("*"))
+    assert any(p.name.endswith(".truth.json") for p in samples)
+    assert find_bags(samples) == [p for p in samples if p.is_dir()]
+    shutil.copy(next(episode.glob("*.mcap")), tmp_path / "ep.mcap")
+    sidecars = ["ep.labels.json", "ep.truth.json", "ep.fragment.json", "ep.policy.npz", ".arm-label.lock"]
+    for name in sidecars:
+        (tmp_path / name).write_text("{}")
+    assert find_bags(sorted(tmp_path.iterdir())) == [tmp_path / "ep.mcap"]
+    (tmp_path / "notes.json").write_text("{}")
+    with pytest.raises(BagError, match="notes.json: not a bag"):
+        find_bags(sorted(tmp_path.iterdir()))

@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import json
+import queue
+import subprocess
+import sys
+import threading
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
@@ -45,3 +49,36 @@ def put_labels(base: str, index: int, labels: list, success: bool, etag: str | N
     sent = {**({"If-Match": f'"{etag}"'} if etag is not None else {}), **(headers or {})}
     return call(f"{base}/api/episodes/{index}/labels", "PUT", {"labels": labels, "success": success},
                 headers=sent, **kw)
+
+
+class LabelServer:
+    """`arm label` as a user runs it, on a free port; the URL is read from what it prints."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "arm_ros.cli", "label", *args, "--port", "0"], cwd=cwd,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.output: list[str] = []
+        threading.Thread(target=self._pump, daemon=True).start()
+        self.url = self._wait_for_url()
+
+    def _pump(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.put(line)
+        self.lines.put("")
+
+    def _wait_for_url(self) -> str:
+        while True:
+            try:
+                line = self.lines.get(timeout=120)
+            except queue.Empty:
+                raise AssertionError(f"arm label printed no URL in 120 s: {''.join(self.output)}") from None
+            self.output.append(line)
+            if not line:
+                raise AssertionError(f"arm label exited ({self.proc.wait()}): {''.join(self.output)}")
+            if line.startswith("open http://127.0.0.1:"):
+                return line.split()[1]
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=20)

@@ -9,15 +9,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import queue
 import shutil
-import subprocess
-import sys
 import tempfile
-import threading
 from pathlib import Path
 
 import pytest
+
+from labelkit import LabelServer
 
 from arm_ros.core.labels import labels_path, load_labels
 
@@ -60,39 +58,6 @@ def browser():
     yield driver
     driver.quit()
     shutil.rmtree(profile, ignore_errors=True)
-
-
-class LabelServer:
-    """`arm label` as a user runs it, on a free port; the URL is read from what it prints."""
-
-    def __init__(self, args: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "arm_ros.cli", "label", *args, "--port", "0"], cwd=cwd,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-        self.url = self._wait_for_url()
-
-    def _pump(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.put(line)
-        self.lines.put("")
-
-    def _wait_for_url(self) -> str:
-        while True:
-            try:
-                line = self.lines.get(timeout=120)
-            except queue.Empty:
-                raise AssertionError(f"arm label printed no URL in 120 s: {''.join(self.output)}") from None
-            self.output.append(line)
-            if not line:
-                raise AssertionError(f"arm label exited ({self.proc.wait()}): {''.join(self.output)}")
-            if line.startswith("open http://127.0.0.1:"):
-                return line.split()[1]
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=20)
 
 
 def _hashes(bag: Path) -> dict[str, str]:
