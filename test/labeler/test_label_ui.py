@@ -1,5 +1,7 @@
 """`arm label` in a real headless Chromium: an episode labelled by keystrokes is saved as typed, and a
-reload shows the same state. The server is the real CLI in a subprocess, over a sample bag copy.
+reload shows the same state; a save refused because another tab saved meanwhile (409) opens the
+conflict dialog, and merge (by key) or overwrite (by click) end in the file as chosen. The server is
+the real CLI in a subprocess, over a sample bag copy.
 
 Needs Debian's chromium + chromium-driver; skipped (with the reason) only outside CI: under CI=true a
 missing browser fails the test, so the CI run cannot pass without it.
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from labelkit import LabelServer
+from labelkit import LabelServer, call, put_labels
 
 from arm_ros.core.labels import labels_path, load_labels
 
@@ -174,5 +176,46 @@ def test_model_suggestions_are_shaded_and_accepted_with_enter(browser, tmp_path)
         _wait_saved(browser, dest, suggestion["labels"], suggestion["success"])
         _keys(browser, Keys.HOME, "-")
         _wait_saved(browser, dest, [-1, *suggestion["labels"][1:]], suggestion["success"])
+    finally:
+        server.stop()
+
+
+def _another_tab_saves(url: str, labels: list, success: bool) -> None:
+    """What a second tab does: read the episode's revision and save over it (HTTP, as the page does)."""
+    base, token = url.split("/?")[0], url.split("token=")[1]
+    etag = call(f"{base}/api/episodes/0", token=token).json()["etag"]
+    assert put_labels(base, 0, labels, success, etag, token=token).status == 200
+
+
+def _wait_conflict(driver) -> str:
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    WebDriverWait(driver, WAIT_S).until(lambda d: d.execute_script("return document.getElementById('conflict').open"))
+    return driver.find_element("id", "conflict-text").text
+
+
+def test_a_conflicting_save_is_merged_or_overwritten_as_chosen(browser, tmp_path):
+    bag = _copy_bag(tmp_path)
+    dest = tmp_path / "bags" / f"{BAG.name}.labels.json"
+    server = LabelServer([str(bag), "--preset", "trossen_aloha", "--cache", str(tmp_path / "cache")], tmp_path)
+    try:
+        browser.get(server.url)
+        _wait_ready(browser)
+        _keys(browser, "+", "+")
+        _wait_saved(browser, dest, [1, 1] + [None] * 11, False)
+        _another_tab_saves(server.url, [1, 1, None, None, None, -1, -1] + [None] * 6, True)
+        _keys(browser, "0")  # interval 2: refused, the file changed since the page's last save
+        assert "1 of them" in _wait_conflict(browser)
+        _keys(browser, "m")  # merge: mine where I labelled since loading (interval 2), theirs elsewhere
+        merged = [1, 1, 0, None, None, -1, -1] + [None] * 6
+        _wait_saved(browser, dest, merged, True)
+        assert _shown(browser)["labels"] == merged and not browser.execute_script(
+            "return document.getElementById('conflict').open")
+
+        _another_tab_saves(server.url, [None] * 13, False)
+        _keys(browser, "-")  # interval 3
+        _wait_conflict(browser)
+        browser.find_element("id", "conflict-overwrite").click()  # keep mine, drop theirs
+        _wait_saved(browser, dest, [1, 1, 0, -1, None, -1, -1] + [None] * 6, True)
     finally:
         server.stop()
