@@ -1,4 +1,5 @@
-"""Helpers of the labeller's server tests: one HTTP request as the page (or an attacker) sends it."""
+"""Helpers of the labeller's tests: one HTTP request as the page (or an attacker) sends it, and `arm label`
+run as a user runs it (LabelServer)."""
 from __future__ import annotations
 
 import json
