@@ -3,8 +3,9 @@
 Pipeline per bag: causal 1 Hz steps (cached on disk) -> step features -> MIMO windows batched
 across bags (or the causal sliding window the live node uses) -> progress -> outputs. Each bag's
 result is kept in `DIR/.parts/` as soon as it is done, so an interrupted run resumes where it
-stopped (removed once every bag is done); a bag that fails is reported and skipped. Final outputs
-are written atomically:
+stopped (removed once every bag is done); a bag that fails is reported and skipped. Every output
+is written atomically and fsynced (core.atomic), and the temporaries a killed run left are removed
+on start, so a run killed at any moment and run again writes what an uninterrupted run writes:
 
     progress.parquet       one row per 1 Hz tick
     awbc_weights.parquet   one row per frame (control messages, or --fps resampled): progress, gain, weight
