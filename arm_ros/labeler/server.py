@@ -140,8 +140,10 @@ class BadBody(Exception):
 async def read_json(request: Request) -> object:
     """The request's JSON body, read as it streams in and given up past MAX_BODY."""
     length = request.headers.get("content-length")
-    if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
-        raise BadBody(413 if length.isdigit() else 400, f"a body of {length} bytes; at most 1 MB is read")
+    if length is not None and not length.isdigit():
+        raise BadBody(400, f"Content-Length {length!r} is not a number")
+    if length is not None and int(length) > MAX_BODY:
+        raise BadBody(413, f"a body of {length} bytes; at most 1 MB is read")
     data = bytearray()
     async for chunk in request.stream():
         data += chunk

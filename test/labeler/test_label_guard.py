@@ -23,7 +23,7 @@ from labelkit import BAG, TOKEN, Reply, call, put_labels
 from arm_ros.core.labels import write_labels
 from arm_ros.core.sampling import Sampling
 from arm_ros.labeler.episodes import STEPS_IN_MEMORY, LabelSession, labels_dest
-from arm_ros.labeler.server import make_app
+from arm_ros.labeler.server import LOOPBACK, host_names, make_app
 from arm_ros.testing.synthetic import SyntheticSpec, write_synthetic
 
 LABELS = "/api/episodes/0/labels"
@@ -75,6 +75,16 @@ def test_host_must_be_this_server(base, server_log):
         reply = call(base + "/api/episodes", headers={"Host": host})
         assert reply.status == 403 and "Host" in _one_line(reply), (host, reply)
     assert server_log.text.count(f"'evil.example:{port}'") == 1  # the refusal is logged, once, on one line
+
+
+def test_host_names_follow_the_listening_address():
+    """What `arm label --host` lets browsers call it: the loopback names always, the address given, and
+    for 0.0.0.0 this machine's name (what the printed URL shows)."""
+    assert host_names("127.0.0.1") == LOOPBACK
+    assert host_names("::1") == LOOPBACK
+    assert host_names("192.0.2.7") == LOOPBACK | {"192.0.2.7"}
+    assert host_names("fe80::1") == LOOPBACK | {"[fe80::1]"}
+    assert {socket.gethostname().lower(), *LOOPBACK} <= host_names("0.0.0.0")
 
 
 def test_writes_need_this_origin_and_the_token_in_a_header(base):
