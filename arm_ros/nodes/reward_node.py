@@ -67,6 +67,7 @@ from arm_ros.pipeline.scorer import CausalScorer
 CHECK_PERIOD_S = 0.01  # the worker looks at the clock at least this often (clock jumps, the first anchor)
 DISCOVERY_PERIOD_S = 1.0  # how often undecided camera transports are looked up in the ROS graph
 WAIT_LOG_S = 5.0  # while a stream has no message yet, say so this often
+INTAKE_WAIT_S = 1.0  # a due tick waits at most this long (ROS time) for the intake to pass it (`intake_now`)
 
 PARAMS = [
     Param("model_path", "", "checkpoint directory; empty = the bundled model"),
@@ -145,6 +146,7 @@ class LiveReward:
         self.early: EarlyEncoding | None = None
         self.stats, self.problems = TickStats(), {}  # problems: stream -> problem logged once until it clears
         self.drops = DropCounts()  # malformed messages the intake dropped
+        self.intake_ns = 0  # the latest receive time (ROS clock) of a message the intake has taken in
         self.resets: queue.SimpleQueue[bool] = queue.SimpleQueue()  # for the worker: True = also the schedule
         self.outputs = RewardOutputs(node)
         self.service = node.create_service(Trigger, "~/reset", self.on_reset)
@@ -208,6 +210,7 @@ class LiveReward:
             jump = self.watch.observe(now, time.monotonic_ns())
             if jump < 0:
                 self.buffers.clear(rejoin=True)
+                self.intake_ns = 0
                 self.resets.put(True)
                 self.log.info(f"clock jumped back {-jump / NS:.2f} s (sim time restarted or a bag played again): "
                               "new episode, buffers and tick schedule cleared")
@@ -222,6 +225,7 @@ class LiveReward:
         received = info.get("received_timestamp") or 0  # rmw receive time (system clock), 0 if unknown
         dwell = max(0, time.time_ns() - received) if received else 0  # how long it waited for this callback
         rec = Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell, msg=msg)
+        self.intake_ns = max(self.intake_ns, rec.recv_ns)
         problem = self.sampler.check(key, msg, rec.stamp_ns, rec.recv_ns)
         if problem is None:
             self.buffers.add(key, rec, now)
@@ -264,13 +268,22 @@ class LiveReward:
         while not self.stop.wait(wait_s):
             try:
                 self.step()
-                wait_s = self.schedule.wait_ns(self.clock_now(), round(CHECK_PERIOD_S * NS), self.early_pending()) / NS
+                wait_s = max(self.schedule.wait_ns(self.intake_now(self.clock_now()), round(CHECK_PERIOD_S * NS),
+                                                   self.early_pending()) / NS, 0.001)
             except Exception as exc:  # noqa: BLE001 - the worker must outlive one bad tick
                 self.log.error(f"tick failed: {type(exc).__name__}: {exc}", throttle_duration_sec=10.0)
                 wait_s = CHECK_PERIOD_S
 
+    def intake_now(self, now: int) -> int:
+        """The time the ticks go by: the clock, held back to the latest arrival the intake has taken in
+        (for up to INTAKE_WAIT_S). A starved process that wakes up reads /clock first, ahead of the
+        frames that arrived in time but wait in the executor's queue; a tick evaluated then would miss
+        them. Ticks wait until a message received after them is in (joint states come at 50 Hz), so
+        every message received by t + latency is buffered before tick t is built."""
+        return now if now - self.intake_ns > round(INTAKE_WAIT_S * NS) else min(now, self.intake_ns)
+
     def step(self) -> None:
-        now = self.clock_now()
+        now = self.intake_now(self.clock_now())
         self.apply_resets()
         if self.schedule.anchor_ns is None:
             anchor = self.buffers.anchor_ns()

@@ -1,5 +1,6 @@
 """One causal rule for gaps, the same offline (MIMO and causal annotation) and live (CausalScorer),
-and the live node's bookkeeping: tick schedule, clock jumps, stream buffers, transport choice."""
+and the live node's bookkeeping: tick schedule, clock jumps, stream buffers, dropped messages and the
+stream status they give, transport choice."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +10,7 @@ from arm_ros.core.sampling import Record
 from arm_ros.core.time import NS
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE
 from arm_ros.model.checkpoint import save_checkpoint
-from arm_ros.nodes.live import ClockWatch, EarlyEncoding, StreamBuffers, TickSchedule, choose_transport
+from arm_ros.nodes.live import ClockWatch, DropCounts, EarlyEncoding, StreamBuffers, TickSchedule, choose_transport
 from arm_ros.pipeline.annotate import AnnotateOptions, causal_predictions, mimo_predictions
 from arm_ros.pipeline.annotation import EpisodeAnnotation, reward_messages
 from arm_ros.pipeline.cache import EpisodeSteps
@@ -168,3 +169,33 @@ def test_transport_is_raw_if_published_else_compressed():
     assert choose_transport("/c", {"/c": [IMAGE], "/c/compressed": [COMPRESSED_IMAGE]}) == "raw"
     assert choose_transport("/c", {"/c": [], "/c/compressed": []}) is None  # only subscribers so far
     assert choose_transport("/c", {"/c": ["std_msgs/msg/String"]}) is None
+
+
+def test_dropped_messages_are_counted_and_the_stream_status_says_why():
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from arm_ros.nodes.diagnostics import stream_status
+
+    drops = DropCounts()
+    assert drops.add("cam", "image_encoding", 10 * NS)  # the first of its kind: the one the node logs
+    assert not drops.add("cam", "image_encoding", 10 * NS + MS)
+    assert drops.add("cam", "stamp_zero", 10 * NS)  # another kind: logged once too
+    assert drops.of("cam") == {"image_encoding": 2, "stamp_zero": 1} and drops.of("arm") == {}
+    buffers = StreamBuffers(["cam", "arm"], "header", max_age_ns=NS // 2)
+
+    def status(t_ns: int) -> tuple[int, str, dict[str, str]]:
+        s = stream_status("n", "cam", "/cam", buffers, t_ns, 0.5, {}, drops)
+        return s.level, s.message, {v.key: v.value for v in s.values}
+
+    level, message, values = status(10 * NS)  # nothing good yet
+    assert (level, message) == (DiagnosticStatus.ERROR, "no good message received: every message dropped "
+                                "(image_encoding, stamp_zero)")
+    assert values["dropped_image_encoding"] == "2" and values["dropped_stamp_zero"] == "1"
+    buffers.add("cam", Record(stamp_ns=9 * NS, recv_ns=9 * NS), now_ns=9 * NS)
+    assert status(10 * NS)[:2] == (DiagnosticStatus.WARN, "stale: every message dropped (image_encoding, stamp_zero)")
+    buffers.add("cam", Record(stamp_ns=10 * NS, recv_ns=10 * NS), now_ns=10 * NS)
+    assert status(10 * NS)[:2] == (DiagnosticStatus.WARN, "ok, dropping malformed messages (image_encoding, "
+                                   "stamp_zero)")
+    buffers.add("cam", Record(stamp_ns=20 * NS, recv_ns=20 * NS), now_ns=20 * NS)
+    level, message, values = status(20 * NS)  # drops long past: ok, the counts stay
+    assert (level, message, values["dropped_image_encoding"]) == (DiagnosticStatus.OK, "ok", "2")
