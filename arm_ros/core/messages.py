@@ -18,6 +18,10 @@ from arm_ros.core.images import compressed_problem, raw_problem
 from arm_ros.core.presets import CAMERAS, Preset, StateSource
 from arm_ros.core.time import NS, seconds
 
+# A stamp may lead its arrival by this much: on sim time, a node starved for a moment takes in the messages
+# queued meanwhile before the /clock that came with them, so their arrival reads up to the stall early (0.6 s
+# seen on a loaded 2-core machine, where max_age, 0.5 s, flagged good messages)
+FUTURE_S = 2.0
 KINDS = ("image_geometry", "image_encoding", "compressed_format", "compressed_truncated", "state_count",
          "state_names", "state_nonfinite", "stamp_zero", "stamp_future")
 
@@ -31,11 +35,11 @@ class Problem:
 
 
 def stamp_problem(stamp_ns: int, recv_ns: int, max_age_ns: int) -> Problem | None:
-    """A header stamp that is unset (zero), or ahead of the message's arrival by more than max_age: a
-    clock that cannot be the sender's, which would anchor ticks in the future or never be picked."""
+    """A header stamp that is unset (zero), or ahead of the message's arrival by more than max_age and
+    FUTURE_S: a clock that cannot be the sender's, which would anchor ticks in the future."""
     if stamp_ns == 0:
         return Problem("stamp_zero", "header stamp is zero (unset)")
-    if stamp_ns - recv_ns > max_age_ns:
+    if stamp_ns - recv_ns > max(max_age_ns, round(FUTURE_S * NS)):
         return Problem("stamp_future", f"header stamp {seconds(stamp_ns)} is {(stamp_ns - recv_ns) / NS:.3f} s "
                                        f"ahead of its arrival at {seconds(recv_ns)}")
     return None

@@ -7,7 +7,7 @@ import pytest
 
 from arm_ros.core.errors import ImageError
 from arm_ros.core.images import decode_image
-from arm_ros.core.messages import KINDS, MessageCheck, stamp_problem
+from arm_ros.core.messages import FUTURE_S, KINDS, MessageCheck, stamp_problem
 from arm_ros.core.sampling import Record, Sampling, TickSampler
 from arm_ros.core.time import NS
 from arm_ros.io.writer import compressed_msg, image_msg, joint_state_msg
@@ -84,8 +84,9 @@ def test_each_malformed_state_kind(check, trossen):
 def test_stamps_zero_or_ahead_of_arrival(check, trossen):
     msg = joint_state_msg(T, trossen.state[0].names, [0.0] * 7)
     assert check(trossen.state[0].topic, msg, 0, T).kind == "stamp_zero"
-    assert check(trossen.state[0].topic, msg, T + NS, T).kind == "stamp_future"
-    assert check(trossen.state[0].topic, msg, T + NS // 2, T) is None  # within max_age of its arrival
+    assert check(trossen.state[0].topic, msg, T + 3 * NS, T).kind == "stamp_future"
+    assert check(trossen.state[0].topic, msg, T + round(FUTURE_S * NS), T) is None  # a starved node's arrival reads early
+    assert MessageCheck(trossen, 5 * NS, "header")(trossen.state[0].topic, msg, T + 3 * NS, T) is None  # < max_age
     assert check(trossen.state[0].topic, msg, T - 10 * NS, T) is None  # old is the sampler's business (stale)
     assert stamp_problem(T, T, NS // 2) is None
     receive = MessageCheck(trossen, NS // 2, "receive")  # stamps unused: an unset one is why one picks receive
