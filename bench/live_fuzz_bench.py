@@ -1,9 +1,10 @@
-"""Live fuzz bench: reward_node beside a CPU hog, fed a sample bag (its high camera as raw Images, the wrist
-cameras compressed) over DDS with /clock, played over and over for `--duration` seconds, with malformed
-messages of every kind mixed into every topic they apply to (bench/live_fuzz_publisher.py). Each play
-restarts the bag's clock, so the node starts a new episode, and every play's ticks must equal
-`arm annotate --mode causal` of the clean bag. test/nodes/test_live_fuzz.py is the one-play version
-(the same code: arm_ros.testing.fuzz).
+"""Live fuzz bench: reward_node beside a CPU hog, fed a sample bag (its high camera as raw rgb8 Images, the
+wrist cameras JPEG; by default at a real ALOHA camera's 30 Hz and 640x480, the sample's frames enlarged
+and repeated at new stamps, its 50 Hz joint states as recorded) over DDS with /clock, played over and over
+for `--duration` seconds, with malformed messages of every kind mixed into every topic they apply to
+(bench/live_fuzz_publisher.py). Each play restarts the bag's clock, so the node starts a new episode, and
+every play's ticks must equal `arm annotate --mode causal` of the clean bag. test/nodes/test_live_fuzz.py
+is the one-play version (the same code: arm_ros.testing.fuzz), on the sample as recorded (--camera-hz 0).
 
 Prints, per kind: messages sent, counted by the node (/diagnostics dropped_<kind>) and its log lines
 about them (one per topic and kind); then the run: good messages sent, crashes, stalls (gaps between
@@ -12,6 +13,7 @@ tick latency (/diagnostics) and the node's RSS 10 % into the run and at its end.
 is wrong.
 
     .venv/bin/python bench/live_fuzz_bench.py --duration 600
+    .venv/bin/python bench/live_fuzz_bench.py --duration 60 --camera-hz 0   # the sample's own 5 Hz x 320x240
 """
 from __future__ import annotations
 
@@ -31,7 +33,14 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(claim_domain()))  # not a test sessio
 from arm_ros.core.messages import KINDS  # noqa: E402
 from arm_ros.core.presets import load_preset  # noqa: E402
 from arm_ros.core.time import NS  # noqa: E402
-from arm_ros.testing.fuzz import Verdict, judge, offline_annotation, run_live_fuzz, with_raw_camera  # noqa: E402
+from arm_ros.testing.fuzz import (  # noqa: E402
+    Verdict,
+    at_camera_rate,
+    judge,
+    offline_annotation,
+    run_live_fuzz,
+    with_raw_camera,
+)
 from arm_ros.testing.load import cpu_hog  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -78,21 +87,43 @@ def failures(v: Verdict, alive: bool) -> list[str]:
     return wrong
 
 
+def frame_size(text: str) -> tuple[int, int]:
+    width, _, height = text.partition("x")
+    try:
+        return int(width), int(height)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a size is WIDTHxHEIGHT, like 640x480, not {text!r}") from None
+
+
+def clean_bag(bag: Path, work: Path, camera_hz: float, size: tuple[int, int]) -> Path:
+    """The bag the node is fed and the offline annotation reads: at `camera_hz` and `size` (0 Hz: as recorded),
+    its high camera raw."""
+    if camera_hz:
+        bag = at_camera_rate(bag, work / f"at_{camera_hz:g}hz", camera_hz, size)
+    return with_raw_camera(bag, work / "clean", HIGH)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=600.0, help="s of playing (default: 600)")
     parser.add_argument("--bag", type=Path, default=HERE.parent / "bags" / "episode_0901_drop")
+    parser.add_argument("--camera-hz", type=float, default=30.0,
+                        help="camera rate the bag's frames are repeated at (default: 30; 0: the bag's own frames)")
+    parser.add_argument("--size", type=frame_size, default=(640, 480),
+                        help="camera frame size with --camera-hz, WIDTHxHEIGHT (default: 640x480)")
     parser.add_argument("--per-kind", type=int, default=3, help="bad messages of each kind per topic and play")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-hog", action="store_true", help="without the CPU hog beside the node")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="live_fuzz_"))
-    clean = with_raw_camera(args.bag, work / "clean", HIGH)
+    clean = clean_bag(args.bag, work, args.camera_hz, args.size)
     offline = offline_annotation(clean, work, load_preset("trossen_aloha"))
     play_s = (offline.tick_ns[-1] - offline.tick_ns[0]) / NS + 1 + PLAY_EXTRA_S
     plays = max(1, round(args.duration / play_s))
-    print(f"{plays} plays of {args.bag.name} ({play_s:.1f} s each), {args.per_kind} bad messages per kind, topic and "
-          f"play; work in {work}", flush=True)
+    streams = (f"cameras at {args.camera_hz:g} Hz x {args.size[0]}x{args.size[1]}" if args.camera_hz
+               else "cameras as recorded")
+    print(f"{plays} plays of {args.bag.name}, {streams} ({play_s:.1f} s each), {args.per_kind} bad messages per "
+          f"kind, topic and play; work in {work}", flush=True)
     with contextlib.nullcontext() if args.no_hog else cpu_hog(bound_s=args.duration + 600):
         run = run_live_fuzz(clean, work, HERE / "live_fuzz_publisher.py", plays=plays, per_kind=args.per_kind,
                             seed=args.seed, timeout_s=args.duration * 1.5 + 180)

@@ -1,6 +1,8 @@
 """Malformed messages mixed into a good stream, for the live node's fuzz test and bench (ROS-free: the
 publisher that sends them over DDS is bench/live_fuzz_publisher.py, which imports this).
 
+- `at_camera_rate`: a sample bag's cameras at a real camera's rate and size (its frames enlarged and
+  repeated at new stamps), for a run at 30 Hz x 640x480 from a 5 Hz x 320x240 sample.
 - `with_raw_camera`: a sample bag with one camera turned into raw rgb8 Images, so one bag carries both
   image types (the node takes each camera's one published transport); this is the clean bag.
 - `plan` and `malform`: seeded extra messages of each kind in core.messages.KINDS on every topic it
@@ -11,6 +13,7 @@ publisher that sends them over DDS is bench/live_fuzz_publisher.py, which import
 """
 from __future__ import annotations
 
+import bisect
 import json
 import subprocess
 import sys
@@ -22,14 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from arm_ros.core.images import decode_image
+from arm_ros.core.images import decode_image, encode_jpeg
 from arm_ros.core.presets import Preset
 from arm_ros.core.resources import resolve_model
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.io.reader import EpisodeReader
 from arm_ros.io.recording import open_recording
-from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, typestore
+from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, header, typestore
 from arm_ros.io.writer import BagWriter, image_msg
 from arm_ros.pipeline.annotation import EpisodeAnnotation
 
@@ -127,6 +130,58 @@ def _malform_state(msg: object, kind: str, v: int) -> None:
     else:
         position[v % len(position)] = (float("nan"), float("inf"), float("-inf"))[v % 3]
         _set_floats(msg, position)
+
+
+def at_camera_rate(src: Path, out: Path, camera_hz: float, size: tuple[int, int]) -> Path:
+    """A copy of bag `src` whose CompressedImage cameras run at `camera_hz` and `size` (width, height):
+    each of a camera's frames resized and JPEG-encoded once, then sent at every stamp of a `camera_hz`
+    grid from the camera's first stamp until its next frame, and no longer than the camera's period (a
+    gap in the sample stays a gap), arriving as late after its stamp as the frame did; no stamp past the
+    bag's end, so it keeps its ticks. Other topics are copied unread. The content is the sample's, the
+    rate and size a real ALOHA camera's (a 5 Hz x 320x240 sample gives each frame 6 times at 30 Hz)."""
+    store, rows = typestore(), []
+    recording = open_recording(src)
+    try:
+        end_ns, cams = recording.metadata.end_time, {c.topic for c in recording.connections
+                                                      if c.msgtype == COMPRESSED_IMAGE}
+        frames: dict[str, list[tuple[int, int, object]]] = {t: [] for t in cams}  # (stamp, delay, resized)
+        for conn, t_ns, raw in recording.messages(list(recording.connections)):
+            if conn.topic not in cams:
+                rows.append((t_ns, conn.topic, conn.msgtype, bytes(raw)))
+                continue
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+            jpeg = np.frombuffer(encode_jpeg(decode_image(msg, size)), np.uint8)
+            resized = store.types[COMPRESSED_IMAGE](header=header(0, msg.header.frame_id), format="jpeg", data=jpeg)
+            frames[conn.topic].append((stamp, t_ns - stamp, resized))
+    finally:
+        recording.close()
+    for topic, got in frames.items():
+        rows += [(s + delay, topic, COMPRESSED_IMAGE, store.serialize_cdr(_restamped(msg, s), COMPRESSED_IMAGE))
+                 for s, delay, msg in _repeated(got, camera_hz, end_ns)]
+    with BagWriter(out) as writer:
+        for t_ns, topic, msgtype, raw in sorted(rows, key=lambda r: r[:2]):
+            writer.write_raw(topic, msgtype, t_ns, raw)
+    return out
+
+
+def _repeated(frames: Sequence[tuple[int, int, object]], hz: float, end_ns: int) -> list[tuple[int, int, object]]:
+    """(stamp, delay, message) at each stamp of an `hz` grid from the first frame's stamp to `end_ns`: the
+    latest frame at or before it, where that frame is less than the frames' median period old."""
+    stamps = [f[0] for f in frames]
+    period = int(np.median(np.diff(stamps))) if len(stamps) > 1 else NS
+    out, j = [], 0
+    while (s := stamps[0] + round(j * NS / hz)) <= end_ns:
+        k = bisect.bisect_right(stamps, s) - 1
+        if s - stamps[k] < period:
+            out.append((s, frames[k][1], frames[k][2]))
+        j += 1
+    return out
+
+
+def _restamped(msg: object, t_ns: int) -> object:
+    _set_stamp(msg, t_ns)
+    return msg
 
 
 def with_raw_camera(src: Path, out: Path, camera_topic: str) -> Path:
