@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import sys
 import tempfile
 from collections import Counter
@@ -114,8 +115,18 @@ def main() -> int:
     parser.add_argument("--per-kind", type=int, default=3, help="bad messages of each kind per topic and play")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-hog", action="store_true", help="without the CPU hog beside the node")
+    parser.add_argument("--keep", action="store_true", help="keep the work folder (bags, node log; ~400 MB at 30 Hz)")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="live_fuzz_"))
+    try:
+        return fuzz(args, work)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def fuzz(args: argparse.Namespace, work: Path) -> int:
+    """One bench run in `work`: the clean bag, its offline annotation, the plays, the verdict (exit code)."""
     clean = clean_bag(args.bag, work, args.camera_hz, args.size)
     offline = offline_annotation(clean, work, load_preset("trossen_aloha"))
     play_s = (offline.tick_ns[-1] - offline.tick_ns[0]) / NS + 1 + PLAY_EXTRA_S
@@ -123,7 +134,7 @@ def main() -> int:
     streams = (f"cameras at {args.camera_hz:g} Hz x {args.size[0]}x{args.size[1]}" if args.camera_hz
                else "cameras as recorded")
     print(f"{plays} plays of {args.bag.name}, {streams} ({play_s:.1f} s each), {args.per_kind} bad messages per "
-          f"kind, topic and play; work in {work}", flush=True)
+          f"kind, topic and play; work in {work}" + (" (kept)" if args.keep else ""), flush=True)
     with contextlib.nullcontext() if args.no_hog else cpu_hog(bound_s=args.duration + 600):
         run = run_live_fuzz(clean, work, HERE / "live_fuzz_publisher.py", plays=plays, per_kind=args.per_kind,
                             seed=args.seed, timeout_s=args.duration * 1.5 + 180)
