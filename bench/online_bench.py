@@ -39,20 +39,10 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from arm_ros.core.resources import resolve_model  # noqa: E402
 from arm_ros.core.time import stamp_ns  # noqa: E402
 from arm_ros.core.cpu import FLAGS, cpu_info  # noqa: E402
-from arm_ros.testing.load import cpu_hog  # noqa: E402
+from arm_ros.testing.load import cpu_hog, rss_mb  # noqa: E402
 
 HERE = Path(__file__).parent
 WARMUP_S = 60.0  # RSS growth is measured from the end of the first minute
-
-
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
 
 
 def node_params(encoder: str, threads: int, clip: list[str]) -> list[str]:

@@ -35,6 +35,7 @@ from arm_ros.io.recording import open_recording
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, header, typestore
 from arm_ros.io.writer import BagWriter, image_msg
 from arm_ros.pipeline.annotation import EpisodeAnnotation
+from arm_ros.testing.load import rss_mb
 
 BAD_KINDS = {
     IMAGE: ("image_geometry", "image_encoding", "stamp_zero", "stamp_future"),
@@ -239,16 +240,6 @@ def offline_annotation(bag: Path, workdir: Path, preset: Preset) -> EpisodeAnnot
 def sent_counts(events: Sequence[Event], plays: int = 1) -> Counter[tuple[str, str]]:
     """(topic, kind) -> messages sent in `plays` plays of the plan."""
     return Counter({key: n * plays for key, n in Counter((e.topic, e.kind) for e in events).items()})
-
-
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
 
 
 @dataclass

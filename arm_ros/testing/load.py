@@ -1,11 +1,12 @@
 """A CPU hog for tests and benchmarks: another process keeping one core busy, as camera drivers, the
-teleop stack and a recorder do on a robot PC."""
+teleop stack and a recorder do on a robot PC; and a process's resident memory, which they report."""
 from __future__ import annotations
 
 import subprocess
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 _BUSY_LOOP = """
 import os, sys, time
@@ -26,3 +27,14 @@ def cpu_hog(bound_s: float = 600.0) -> Iterator[subprocess.Popen]:
     finally:
         proc.kill()
         proc.wait()
+
+
+def rss_mb(pid: int) -> float:
+    """The resident memory of process `pid` in MB (/proc), NaN once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
