@@ -9,7 +9,7 @@ is the one-play version (the same code: arm_ros.testing.fuzz), on the sample as 
 Prints, per kind: messages sent, counted by the node (/diagnostics dropped_<kind>) and its log lines
 about them (one per topic and kind); then the run: good messages sent, crashes, stalls (gaps between
 two rewards of a play longer than 2 periods), ticks published / expected / equal to offline, the worst
-tick latency (/diagnostics) and the node's RSS 10 % into the run and at its end. Exits 1 if any of it
+tick latency (/diagnostics) and the node's RSS 10 % and 50 % into the run and at its end. Exits 1 if any of it
 is wrong.
 
     .venv/bin/python bench/live_fuzz_bench.py --duration 600
@@ -64,8 +64,7 @@ def kind_rows(v: Verdict) -> list[str]:
 
 
 def run_rows(v: Verdict, wall_s: float, alive: bool, rss: list[float], good: int, bad: int) -> list[str]:
-    start = rss[len(rss) // 10] if rss else float("nan")
-    end = rss[-1] if rss else float("nan")
+    at = [rss[min(len(rss) - 1, len(rss) * q // 10)] if rss else float("nan") for q in (1, 5, 10)]
     return ["| measure | value |", "|---|---|",
             f"| duration | {wall_s:.0f} s wall, {v.plays} plays of the bag |",
             f"| messages sent | {good} good, {bad} bad |",
@@ -74,7 +73,7 @@ def run_rows(v: Verdict, wall_s: float, alive: bool, rss: list[float], good: int
             f"| ticks published / expected | {v.ticks_published} / {v.ticks_expected} |",
             f"| ticks equal to offline | {v.ticks_equal} |",
             f"| worst tick latency | {v.worst_latency_s:.3f} s |",
-            f"| node RSS start / end | {start:.0f} / {end:.0f} MB |"]
+            f"| node RSS at 10 % / 50 % / the end of the run | {at[0]:.0f} / {at[1]:.0f} / {at[2]:.0f} MB |"]
 
 
 def failures(v: Verdict, alive: bool) -> list[str]:
