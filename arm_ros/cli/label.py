@@ -42,11 +42,13 @@ One arm label per folder of bags: a second one over the same folder stops with t
 
 
 def cmd_label(args: argparse.Namespace) -> int:
+    from arm_ros.core.atomic import clean_stale_temps
     from arm_ros.core.presets import load_preset
     from arm_ros.io.discover import find_bags
     from arm_ros.labeler.episodes import DEFAULT_IMAGE_SIZE, LabelSession, labels_dest
     from arm_ros.labeler.lock import lock_folders
     from arm_ros.labeler.server import host_names, listen, make_app, serve, url
+    from arm_ros.pipeline.cache import clean_cache
 
     if args.model and args.image_size:
         raise ArmError("--image-size: with --model the frames are the model's own size; give one or the other")
@@ -56,7 +58,10 @@ def cmd_label(args: argparse.Namespace) -> int:
         engine, preset, sampling = None, load_preset(args.preset), sampling_from(args, 1.0)
     sock = listen(args.host, args.port)  # before decoding: a busy port fails at once
     bags = find_bags(args.paths)
-    locks = lock_folders({labels_dest(b).parent for b in bags}, url(sock, args.host, None))  # also before decoding
+    folders = {labels_dest(b).parent for b in bags}
+    locks = lock_folders(folders, url(sock, args.host, None))  # also before decoding
+    clean_stale_temps(*folders)  # a killed run's half-written labels; ours to remove now that we hold the folders
+    clean_cache(args.cache)
     logging.getLogger("arm_ros.labeler.refused").setLevel(logging.WARNING)  # a refused request is news
     signal.signal(signal.SIGTERM, _exit)  # uvicorn re-raises it once stopped: unwind, so the locks are released
     try:

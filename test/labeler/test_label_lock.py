@@ -10,6 +10,8 @@ import sys
 
 from labelkit import LabelServer
 
+from arm_ros.core.atomic import temp_root
+from arm_ros.labeler.episodes import labels_dest
 from arm_ros.labeler.lock import LOCK_NAME, lock_folders
 
 
@@ -46,3 +48,19 @@ def test_a_killed_runs_lock_is_taken_again(bag, tmp_path):
     finally:
         held.release()
     assert not lock.exists()
+
+
+def test_a_killed_runs_half_written_labels_are_removed_on_start(bag, tmp_path):
+    """A labels file being written when `arm label` was killed stays a temporary beside the bag; the next
+    run, holding the folder's lock, removes it (a live writer's temporary would be kept: test_atomic)."""
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = temp_root(labels_dest(bag)).with_name(
+        temp_root(labels_dest(bag)).name.replace(f"-{os.getpid()}-", f"-{int(dead.stdout)}-"))
+    stale.mkdir()
+    (stale / labels_dest(bag).name).write_text('{"half": ')
+    server = LabelServer(_label(bag, tmp_path), tmp_path)
+    try:
+        assert not stale.exists()
+        assert sorted(p.name for p in bag.parent.iterdir()) == sorted([bag.name, LOCK_NAME])
+    finally:
+        server.stop()
