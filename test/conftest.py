@@ -38,20 +38,6 @@ def rclpy_context():
     rclpy.shutdown()
 
 
-def spin_until(node, predicate, timeout_s: float = 15.0) -> bool:
-    """Spin `node` until predicate() holds or the timeout passes; discovery takes 0.5-3 s here."""
-    import time
-
-    import rclpy
-
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        rclpy.spin_once(node, timeout_sec=0.05)
-    return True
-
-
 def pytest_report_header(config) -> str:  # noqa: ANN001 - pytest's Config
     """The CPU class the CPU-dependent expectations follow (core.cpu; ONEDNN_MAX_CPU_ISA caps it)."""
     from arm_ros.core.cpu import cpu_class, cpu_info

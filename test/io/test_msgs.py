@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import spin_until
+from helpers.dds import spin_until
 
 from arm_ros.io import BagWriter
 from arm_ros.io.reader import Reader

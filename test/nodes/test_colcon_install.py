@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import spin_until
+from helpers.dds import spin_until
 from test_reward_node import stop
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

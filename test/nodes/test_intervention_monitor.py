@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import spin_until
+from helpers.dds import spin_until
 
 from arm_ros.cli import main
 from arm_ros.core.intervention import REQUEST, TAKEOVER_END, TAKEOVER_START

@@ -5,7 +5,7 @@ lifecycle API and released by cleanup and shutdown, and every node parameter des
 from __future__ import annotations
 
 import pytest
-from conftest import spin_until
+from helpers.dds import spin_until
 from test_reward_node import FakeRobot, start_node, stop
 
 from arm_ros.model.checkpoint import save_checkpoint

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from helpers.dds import spin_until
 
 from arm_ros.core.resources import resolve_model
 from arm_ros.core.sampling import Sampling
