@@ -85,10 +85,14 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
+    from arm_ros.core.time import NS
     from arm_ros.nodes.player import play
 
-    sent = play(args.bag, args.rate, args.clock, args.topics, args.wait)
+    sent, late = play(args.bag, args.rate, args.clock, args.topics, args.wait)
     print(f"published {sent} messages from {args.bag}")
+    for span in late:  # a node on this clock saw these messages late, as they were
+        print(f"arm play: warning: fell behind the recording by up to {span.worst_s:.2f} s over bag time "
+              f"{span.start_ns / NS:.3f}-{span.end_ns / NS:.3f} s (the CPU was busy)", file=sys.stderr)
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
@@ -24,6 +25,30 @@ CLOCK_PERIOD_S = 0.01
 # once a subscriber shows here, time for its side of the match to complete: a best-effort reader drops
 # samples from a writer it has not matched yet, and losing a bag's first messages shifts every tick
 MATCH_SETTLE_S = 0.5
+LATE_S = 0.05  # a message published this much after its due time counts as late
+LATE_GAP_S = 1.0  # late messages closer than this in bag time form one late span
+
+
+@dataclass(frozen=True)
+class LateSpan:
+    """Bag time [start_ns, end_ns] over which messages went out late (the player was starved of CPU), by up
+    to `worst_s`. A node on the player's /clock sees those messages arrive late, as they did."""
+
+    start_ns: int
+    end_ns: int
+    worst_s: float
+
+
+def late_spans(late: list[tuple[int, float]]) -> list[LateSpan]:
+    """(bag time, seconds late) of each late message, in bag-time order -> the spans they form."""
+    spans: list[LateSpan] = []
+    for t_ns, late_s in late:
+        if spans and t_ns - spans[-1].end_ns <= LATE_GAP_S * NS:
+            last = spans[-1]
+            spans[-1] = LateSpan(last.start_ns, t_ns, max(last.worst_s, late_s))
+        else:
+            spans.append(LateSpan(t_ns, t_ns, late_s))
+    return spans
 
 
 def message_class(msgtype: str) -> type:
@@ -61,10 +86,12 @@ class BagPlayer(Node):
             time.sleep(MATCH_SETTLE_S)
 
     def play(self) -> int:
-        """Publish everything in bag-time order; return the number of messages sent."""
+        """Publish everything in bag-time order; return the number of messages sent. Messages that went
+        out late (the process starved of CPU) are in `self.late`: (bag time, seconds late)."""
         start_bag = self.reader.metadata.start_time
         start_wall = time.monotonic()
         sent = 0
+        self.late: list[tuple[int, float]] = []
         self._publish_clock(start_bag)
         for conn, t_ns, raw in self.reader.messages(self.connections):
             due = start_wall + (t_ns - start_bag) / NS / self.rate
@@ -75,13 +102,16 @@ class BagPlayer(Node):
             self._publish_clock(t_ns)
             self.publishers_by_topic[conn.topic].publish(bytes(raw))
             sent += 1
+            if (late := time.monotonic() - due) > LATE_S:
+                self.late.append((t_ns, late))
         return sent
 
     def close(self) -> None:
         self.reader.close()
 
 
-def play(bag: Path, rate: float, clock: bool, topics: list[str] | None, wait_s: float) -> int:
+def play(bag: Path, rate: float, clock: bool, topics: list[str] | None, wait_s: float) -> tuple[int, list[LateSpan]]:
+    """Play `bag`: (messages sent, the spans of bag time over which they went out late)."""
     from arm_ros.nodes.ros_env import configure_dds
 
     configure_dds()
@@ -89,7 +119,8 @@ def play(bag: Path, rate: float, clock: bool, topics: list[str] | None, wait_s: 
     player = BagPlayer(bag, rate, clock, topics)
     try:
         player.wait_for_subscribers(wait_s)
-        return player.play()
+        sent = player.play()
+        return sent, late_spans(player.late)
     finally:
         time.sleep(0.2)  # let the last messages leave before the participant goes away
         player.close()

@@ -2,6 +2,7 @@
 a camera that stops and resumes, bad or missing inputs, and start-up errors."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -41,10 +42,25 @@ def stop(proc: subprocess.Popen) -> str:
     return proc.stdout.read() if proc.stdout else ""
 
 
-def play(bag: Path) -> None:
+PLAYS = 3  # at most, while the player reports that it fell behind (a void play, not a node fault)
+LATE = re.compile(r"fell behind the recording by up to ([\d.]+) s over bag time ([\d.]+)-([\d.]+) s")
+
+
+def play(bag: Path) -> list[tuple[float, float, float]]:
+    """Play the bag on /clock; (start s, end s, worst s late) of the bag time over which the player,
+    starved of CPU, published late (it says so): the node saw those messages late, as they were."""
     player = subprocess.run([sys.executable, "-m", "arm_ros.cli", "play", str(bag), "--clock", "--wait", "20"],
                             capture_output=True, text=True, timeout=120)
     assert player.returncode == 0, player.stderr
+    return [(float(a), float(b), float(worst)) for worst, a, b in LATE.findall(player.stderr)]
+
+
+def delivered_late(t_s: float, spans: list[tuple[float, float, float]], sampling: Sampling) -> bool:
+    """Whether a message tick t could pick (bag time in [t - max_age, t]) reached the node after t + latency
+    because the player published it late: such a tick cannot equal the offline one, through no fault of
+    the node's."""
+    return any(a <= t_s and b >= t_s - sampling.max_age_s and min(b, t_s) + worst > t_s + sampling.latency_s
+               for a, b, worst in spans)
 
 
 @pytest.fixture
@@ -56,7 +72,9 @@ def cpu_hog():
 
 def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
     """Every tick equals the offline causal annotation, while frames encoded early (halfway through
-    the latency allowance) are used wherever they were still the tick's frames."""
+    the latency allowance) are used wherever they were still the tick's frames. The premise is that the
+    player delivers each message within the allowance; a play in which it says it fell behind that far
+    (starved of CPU) is void and played again: the node rightly does not use a message that came late."""
     from arm_ros_msgs.msg import ArmReward
     from diagnostic_msgs.msg import DiagnosticArray
 
@@ -71,19 +89,25 @@ def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
     node = start_node("use_sim_time:=true", "preset:=trossen_aloha", "latency:=0.25")
     try:
         assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
-        play(bag)
-        spin_until(listener, lambda: len(got) >= 14 and ticks and int(ticks[-1]["ticks"]) >= 14, 10)
+        engine = load_engine(resolve_model(None))
+        sampling = Sampling(rate_hz=engine.cfg.rate_hz, latency_s=0.25)
+        (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
+                                 AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",
+                                 sampling=sampling)
+        for plays in range(1, PLAYS + 1):  # a play the player could not deliver on time is void: play again
+            got.clear()
+            late = play(bag)  # played again, the bag's clock jumps back: the node starts a new episode
+            spin_until(listener, lambda: len(got) >= 14 and ticks and int(ticks[-1]["ticks"]) >= 14 * plays, 10)
+            if not any(delivered_late(t / NS, late, sampling) for t in offline.tick_ns):
+                break
     finally:
         log = stop(node)
         listener.destroy_node()
+    assert not any(delivered_late(t / NS, late, sampling) for t in offline.tick_ns), (late, "player late every time")
     assert int(ticks[-1]["early_encoded"]) > 0, ticks[-1]
-    engine = load_engine(resolve_model(None))
-    (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
-                             AnnotateOptions(mode="causal", plots=False, mcap=False), cache_dir=tmp_path / "c",
-                             sampling=Sampling(rate_hz=engine.cfg.rate_hz, latency_s=0.25))
     online = {stamp_ns(m.header.stamp): m for m in got}
     assert len(got) == len(online) == int(offline.valid.sum()) == 14, log
-    assert set(online) == set(offline.newest_ns.tolist()), (sorted(online), offline.newest_ns, log)
+    assert set(online) == set(offline.newest_ns.tolist()), (sorted(online), offline.newest_ns, late, log)
     for t in range(len(offline.tick_ns)):
         msg = online[int(offline.newest_ns[t])]
         assert msg.advantage == offline.advantage[t]
