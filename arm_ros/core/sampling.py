@@ -73,6 +73,12 @@ class Record:
     def time(self, stamp_source: str) -> int:
         return self.stamp_ns if stamp_source == "header" else self.recv_ns
 
+    def counts_from(self, stamp_source: str, latency_ns: int) -> int:
+        """The first tick instant at which this record counts (`candidates`): its time, or later when it
+        was received more than the latency allowance after it. The streams' first records anchor the
+        ticks by this instant, so a first frame that came late cannot make the very first tick stale."""
+        return max(self.time(stamp_source), self.recv_ns - latency_ns)
+
 
 def header_stamp_ns(raw: bytes | memoryview) -> int:
     """Header stamp of a CDR-serialised message that starts with std_msgs/Header, without decoding it.

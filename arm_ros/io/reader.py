@@ -211,16 +211,17 @@ class EpisodeReader:
         return out[~far]
 
     def first_tick_ns(self) -> int:
-        """Ticks start at the first instant at which every stream has a message: the latest of
-        the streams' first good messages' times (stamps or receive times, per stamp_source;
-        TickSampler.first)."""
+        """Ticks start at the first instant at which every stream has a message that counts: the latest
+        of the instants from which the streams' first good messages count (their stamps or receive
+        times, per stamp_source, or later for one received after the latency allowance;
+        Record.counts_from, TickSampler.first)."""
         firsts = []
         for key, (topic, _, conns) in self.streams.items():
             first = self._sampler.first(key, (rec for _, rec in self._timed(conns)), self._decode)
             if first is None:
                 raise BagError(f"{self.path}: topic {topic}: none of its {sum(c.msgcount for c in conns)} "
                                "messages can be read")
-            firsts.append(first.time(self.stamp_source))
+            firsts.append(first.counts_from(self.stamp_source, self.latency_ns))
         return max(firsts)
 
     def tick_times(self) -> list[int]:

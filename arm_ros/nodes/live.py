@@ -39,8 +39,9 @@ TRANSPORTS = {"raw": ("", IMAGE), "compressed": ("/compressed", COMPRESSED_IMAGE
 class StreamBuffers:
     """Records per stream key, bounded by receive time; thread-safe."""
 
-    def __init__(self, keys: Sequence[str], stamp_source: str, max_age_ns: int) -> None:
-        self.keys, self.stamp_source, self.max_age_ns = list(keys), stamp_source, max_age_ns
+    def __init__(self, keys: Sequence[str], stamp_source: str, max_age_ns: int, latency_ns: int = 0) -> None:
+        self.keys, self.stamp_source = list(keys), stamp_source
+        self.max_age_ns, self.latency_ns = max_age_ns, latency_ns
         self.lock = threading.Lock()
         self.clear()
 
@@ -67,7 +68,7 @@ class StreamBuffers:
             arrivals.append(rec.recv_ns)
             while arrivals and arrivals[0] < rec.recv_ns - round(RATE_WINDOW_S * NS):
                 arrivals.popleft()
-            self.first_ns.setdefault(key, time_ns)
+            self.first_ns.setdefault(key, rec.counts_from(self.stamp_source, self.latency_ns))
             self.rejoin = self.rejoin and len(self.first_ns) < len(self.keys)
 
     def snapshot(self) -> dict[str, list[Record]]:
@@ -75,7 +76,8 @@ class StreamBuffers:
             return {k: list(v) for k, v in self.records.items()}
 
     def anchor_ns(self) -> int | None:
-        """The first tick: the latest of the streams' first message times, once every stream has one."""
+        """The first tick: the latest of the instants from which the streams' first messages count
+        (Record.counts_from, as the offline reader anchors), once every stream has one."""
         with self.lock:
             return max(self.first_ns.values()) if len(self.first_ns) == len(self.keys) else None
 

@@ -137,7 +137,8 @@ class LiveReward:
         self.cameras = CameraTransports(node, {cam: self.preset.cameras[cam] for cam in CAMERAS}, p["transport"],
                                         self.camera_decided)
         self.topics = {cam: self.cameras.topic(cam) for cam in CAMERAS} | {s.topic: s.topic for s in self.preset.state}
-        self.buffers = StreamBuffers(self.keys, self.sampling.stamp_source, self.sampling.max_age_ns)
+        self.buffers = StreamBuffers(self.keys, self.sampling.stamp_source, self.sampling.max_age_ns,
+                                     self.sampling.latency_ns)
         self.schedule = TickSchedule(self.sampling.period_ns, self.sampling.latency_ns)
         self.watch, self.clock_lock = ClockWatch(self.sampling.max_age_ns), threading.Lock()
         self.sampler = TickSampler(self.preset, self.topics, self.sampling, image_size=tuple(cfg.image_size),

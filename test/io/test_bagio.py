@@ -205,13 +205,41 @@ def test_writer_is_atomic(tmp_path: Path, trossen):
     assert not dest.exists() and list(tmp_path.iterdir()) == []
 
 
+def write_lagging(path: Path, trossen, camera_lag_ns) -> Path:
+    """A 2 s bag, cameras at 10 Hz and joint states at 50 Hz from t = 1 s, joint states received 2 ms
+    after their stamps and frame k of camera `cam` `camera_lag_ns(cam, k)` after its stamp."""
+    with BagWriter(path) as writer:
+        for k in range(100):
+            t = NS + k * NS // 50
+            if k % 5 == 0:
+                for cam in CAMERAS:
+                    writer.write(trossen.cameras[cam], t + camera_lag_ns(cam, k // 5),
+                                 image_msg(t, synthetic_frame(k, 16, 12), "rgb8"))
+            for src in trossen.state:
+                names = list(src.names) or [f"joint{i}" for i in range(max(src.indices) + 1)]
+                writer.write(src.topic, t + 2_000_000, joint_state_msg(t, names, [0.0] * len(names)))
+    return path
+
+
 def test_messages_arriving_after_the_latency_allowance_are_not_used(tmp_path: Path, trossen):
     """A frame stamped at the tick but received 80 ms later was not available to a live node."""
-    spec = SyntheticSpec(latency_ns=80_000_000)
-    bag = write_synthetic(tmp_path / "ep", trossen, spec)
+    bag = write_lagging(tmp_path / "ep", trossen, lambda cam, k: 80_000_000 if k else 2_000_000)
     with EpisodeReader(bag, trossen, Sampling(latency_s=0.05)) as reader:
         tick = list(reader.ticks())[1]
     assert tick.stamps_ns["high"] == tick.t_ns - NS // 10  # the previous frame, already received
     with EpisodeReader(bag, trossen, Sampling(latency_s=0.1)) as reader:
         tick = list(reader.ticks())[1]
     assert tick.stamps_ns["high"] == tick.t_ns
+
+
+def test_a_first_frame_received_late_does_not_make_the_first_tick_stale(tmp_path: Path, trossen):
+    """The first tick is the first instant at which every stream has a message that counts: a camera's
+    first frames received late (a live subscriber's first samples often are: 0.3, 0.25 and 0.15 s after
+    their stamps) moves it to 0.25 s later (latency allowance 0.05 s), where the first one counts,
+    instead of a stale tick 0."""
+    lags = {0: 300_000_000, 1: 250_000_000, 2: 150_000_000}
+    bag = write_lagging(tmp_path / "ep", trossen, lambda cam, k: lags.get(k, 2_000_000) if cam == "high" else 2_000_000)
+    with EpisodeReader(bag, trossen, Sampling(latency_s=0.05)) as reader:
+        ticks = list(reader.ticks())
+    assert ticks[0].t_ns == NS + 250_000_000 and all(t.valid for t in ticks), [t.problem for t in ticks]
+    assert ticks[0].stamps_ns["high"] == NS  # the only frame received by the tick + 0.05 s

@@ -199,3 +199,12 @@ def test_dropped_messages_are_counted_and_the_stream_status_says_why():
     buffers.add("cam", Record(stamp_ns=20 * NS, recv_ns=20 * NS), now_ns=20 * NS)
     level, message, values = status(20 * NS)  # drops long past: ok, the counts stay
     assert (level, message, values["dropped_image_encoding"]) == (DiagnosticStatus.OK, "ok", "2")
+
+
+def test_buffers_anchor_where_a_late_first_message_counts():
+    """A first frame received 0.3 s after its stamp counts from receive - latency: the anchor waits for it,
+    as the offline reader's first tick does (Record.counts_from)."""
+    b = StreamBuffers(["cam", "arm"], "header", max_age_ns=NS // 2, latency_ns=50 * MS)
+    b.add("arm", Record(stamp_ns=10 * NS, recv_ns=10 * NS + 2 * MS), now_ns=10 * NS + 2 * MS)
+    b.add("cam", Record(stamp_ns=10 * NS, recv_ns=10 * NS + 300 * MS), now_ns=10 * NS + 300 * MS)
+    assert b.anchor_ns() == 10 * NS + 250 * MS
