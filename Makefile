@@ -8,7 +8,7 @@ BUILD := build
 MSG_PKG := msg_schemas/arm_ros_msgs
 MSG_SRC := $(MSG_PKG)/CMakeLists.txt $(MSG_PKG)/package.xml $(wildcard $(MSG_PKG)/msg/*.msg)
 
-.PHONY: venv demo test bench clean browser
+.PHONY: venv demo test bench clean browser lerobot-env
 
 venv: $(VENV)/.pkg-stamp
 
@@ -51,6 +51,24 @@ bench: venv
 	$(PY) bench/io_bench.py
 	$(PY) bench/model_bench.py
 	$(PY) bench/annotate_bench.py
+
+# LeRobot's own environments, one per LeRobot line that test/pipeline/test_lerobot_parity.py checks the weights
+# against (requirements-lerobot-<version>.txt). They live outside the clone so that fresh clones reuse them, and
+# `make test` does not build them (several GB each: PyPI's torch is a CUDA build); the tests skip without them.
+LEROBOT_ENVS ?= $(or $(ARM_LEROBOT_ENVS),$(HOME)/.cache/arm_ros/lerobot)
+LEROBOT_VERSIONS := $(patsubst requirements-lerobot-%.txt,%,$(wildcard requirements-lerobot-*.txt))
+# LeRobot >= 0.5 needs Python >= 3.12; 0.4.x runs on the project's 3.11.
+LEROBOT_PY_0.4.4 ?= python3.11
+LEROBOT_PY_0.6.1 ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12) python3.12)
+
+lerobot-env: $(foreach v,$(LEROBOT_VERSIONS),$(LEROBOT_ENVS)/$(v)/.stamp)
+
+$(LEROBOT_ENVS)/%/.stamp: requirements-lerobot-%.txt
+	test -x $(@D)/bin/python || $(LEROBOT_PY_$*) -m venv $(@D)
+	$(@D)/bin/python -m pip install -q --upgrade pip
+	$(@D)/bin/python -m pip install -q -r $<
+	$(@D)/bin/python -c "import lerobot, torch; print('lerobot', lerobot.__version__, 'torch', torch.__version__)"
+	touch $@
 
 clean:
 	rm -rf $(BUILD) $(VENV)

@@ -12,16 +12,23 @@ Frames are one per message of the preset's first state topic, or with `fps` the 
 resampling t0 + k / fps (t0 = that topic's earliest stamp), so frame_index = round((t - t0) * fps).
 Episodes are numbered in the order `annotate` lists the bags (sorted by path) and `index` runs over the
 whole set, as in a LeRobot dataset converted from the same bags in the same order; `dataset_episodes`
-checks every episode's frame count against the dataset's own and refuses a mismatch.
+checks every episode's frame count and global index range, and the frame rate, against the dataset's own
+and refuses a mismatch.
 
-`FrameWeights` serves awbc_weights.parquet to a training loop by each sample's global `index`, with the
-interface of LeRobot's RA-BC weight provider, so LeRobot's train loop can weigh by AW-BC too.
+Two ways into a LeRobot training loop (docs/annotating.md gives the commands per LeRobot version):
+- `FrameWeights` serves awbc_weights.parquet by each sample's global `index` as a LeRobot `SampleWeighter`
+  (v0.6's ABC, or the duck-typed `RABCWeights` interface of 0.4.3-0.5.x), for the policies whose
+  `forward(batch, reduction="none")` gives per-sample losses (pi0, pi05, smolvla);
+- `weighted_sampler` draws frames with probability proportional to their weight, for the policies without
+  per-sample losses (ACT, diffusion): the same expected gradient, no change to the policy.
+LeRobot itself is imported only when present and only when these are used.
 """
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -30,9 +37,13 @@ import pyarrow.parquet as pq
 from arm_ros.core import awbc
 from arm_ros.core.atomic import write_json
 from arm_ros.core.errors import ArmError
-from arm_ros.io.lerobot import episode_lengths
+from arm_ros.io.lerobot import dataset_episodes, dataset_fps
 from arm_ros.io.tables import write_table
-from arm_ros.pipeline.annotation import EpisodeAnnotation
+
+if TYPE_CHECKING:  # a type only: the weights must import where bags cannot be read (a LeRobot environment)
+    import torch
+
+    from arm_ros.pipeline.annotation import EpisodeAnnotation
 
 AWBC_SCHEMA = pa.schema([
     ("index", pa.int64()), ("episode_index", pa.int64()), ("episode", pa.string()), ("frame_index", pa.int64()),
@@ -53,7 +64,7 @@ class WeightOptions:
     kappa: float = 0.01  # RA-BC's kappa (LeRobot's rabc_kappa)
     fps: float | None = None  # frames resampled at this rate (a LeRobot dataset's fps); None: one per message
     stats_from: Path | None = None  # reuse the weight statistics of an earlier annotation (DIR/awbc_stats.json)
-    dataset_episodes: Path | None = None  # a LeRobot meta/episodes table (or CSV) the frame counts must match
+    dataset_episodes: Path | None = None  # a LeRobot dataset (or episodes table, CSV) the frames must match
 
     def __post_init__(self) -> None:
         """Refuse a bad option before any bag is annotated, not when the weights are written at the end."""
@@ -93,16 +104,35 @@ def episode_frames(a: EpisodeAnnotation, fps: float | None) -> EpisodeFrames:
                                                                       frame_ns))
 
 
-def check_dataset_lengths(path: Path, frames: Sequence[EpisodeFrames], fps: float | None) -> None:
-    """Refuse to write weights for a dataset whose episodes do not have these frame counts, in this order."""
-    lengths = episode_lengths(path)
-    if len(lengths) != len(frames):
-        raise ArmError(f"{path}: the dataset has {len(lengths)} episodes, this annotation {len(frames)} "
+def check_dataset(path: Path, frames: Sequence[EpisodeFrames], fps: float | None) -> None:
+    """Refuse to write weights for a dataset whose frames are not these: its fps (meta/info.json), and
+    every episode's frame count and global index range (dataset_from_index/to_index), in this order."""
+    _check_fps(path, fps)
+    episodes = dataset_episodes(path)
+    if len(episodes) != len(frames):
+        raise ArmError(f"{path}: the dataset has {len(episodes)} episodes, this annotation {len(frames)} "
                        f"({', '.join(f.episode for f in frames)})")
-    for k, (n, f) in enumerate(zip(lengths, frames)):
-        if n != len(f):
-            raise ArmError(f"{path}: episode {k} ({f.episode}) has {n} frames in the dataset but {len(f)} here "
-                           f"({'--fps ' + format(fps, 'g') if fps else 'one frame per control message'})")
+    start = 0
+    for k, (e, f) in enumerate(zip(episodes, frames)):
+        if e.length != len(f):
+            raise ArmError(f"{path}: episode {k} ({f.episode}) has {e.length} frames in the dataset but {len(f)} "
+                           f"here ({'--fps ' + format(fps, 'g') if fps else 'one frame per control message'})")
+        if e.index_from is not None and (e.index_from, e.index_to) != (start, start + len(f)):
+            raise ArmError(f"{path}: episode {k} ({f.episode}) has index {e.index_from}..{e.index_to} in the "
+                           f"dataset but {start}..{start + len(f)} here (dataset_from_index/dataset_to_index)")
+        start += len(f)
+
+
+def _check_fps(path: Path, fps: float | None) -> None:
+    found = dataset_fps(path)
+    if found is None:
+        return
+    info, dataset = found
+    if fps is None:
+        raise ArmError(f"{info}: the dataset is at {dataset:g} fps but this annotation has one frame per control "
+                       f"message: annotate with --fps {dataset:g}")
+    if abs(dataset - fps) > 1e-9 * dataset:
+        raise ArmError(f"{info}: the dataset is at {dataset:g} fps but --fps is {fps:g}")
 
 
 def weight_stats(frames: Sequence[EpisodeFrames], opts: WeightOptions
@@ -129,7 +159,7 @@ def write_frame_outputs(annotations: Sequence[EpisodeAnnotation], out: Path, opt
     """Check, then write the four per-frame outputs; returns every frame's weight (dataset order)."""
     frames = [episode_frames(a, opts.fps) for a in annotations]
     if opts.dataset_episodes is not None:
-        check_dataset_lengths(Path(opts.dataset_episodes), frames, opts.fps)
+        check_dataset(Path(opts.dataset_episodes), frames, opts.fps)
     stats, source, gains = weight_stats(frames, opts)
     weights = awbc.weights(np.concatenate(gains), opts.rule, stats, awbc.Thresholds(kappa=opts.kappa))
     columns = _columns(frames, gains, weights)
@@ -170,20 +200,25 @@ def write_mapping(path: Path, frames: Sequence[EpisodeFrames], fps: float | None
 
 
 class FrameWeights:
-    """Precomputed per-frame weights (awbc_weights.parquet) for a training loop, looked up by each
-    sample's global `index`. `compute_batch_weights(batch)` has the signature and return value of
-    LeRobot's `RABCWeights.compute_batch_weights`: weights rescaled to sum to the batch size, and the
-    raw mean and counts at 0 and 1 for logging; frames not in the table weigh `fallback`."""
+    """Precomputed per-frame weights (awbc_weights.parquet) for a LeRobot training loop, looked up by each
+    sample's global `index`: a LeRobot `SampleWeighter` (registered with v0.6's ABC when LeRobot is
+    importable; 0.4.x has no ABC and duck-types `RABCWeights`). `compute_batch_weights(batch)` returns what
+    `RABCWeights` does: the weights rescaled to sum to the batch size, on the batch's device (or `device`),
+    and the raw mean and counts at 0 and 1 under the keys both LeRobot lines log; frames not in the table
+    weigh `fallback`. `get_stats()` gives the statistics the weights came from (awbc_stats.json beside the
+    table), under the keys LeRobot's train script logs."""
 
     def __init__(self, path: str | Path, fallback: float = 1.0, eps: float = awbc.EPS, device=None) -> None:
         try:
-            table = pq.read_table(path, columns=["index", "weight"]).to_pydict()
+            table = pq.read_table(path, columns=["index", "weight", "gain"]).to_pydict()
         except (OSError, pa.ArrowException) as exc:
             raise ArmError(f"{path}: not an awbc_weights table ({exc})") from None
         index = np.asarray(table["index"], np.int64)
         self.table = np.full(int(index.max(initial=-1)) + 1, np.nan, np.float32)
         self.table[index] = table["weight"]
         self.fallback, self.eps, self.device = fallback, eps, device
+        self._stats = _table_stats(Path(path), np.asarray(table["gain"], np.float64), len(index))
+        _register_with_lerobot()
 
     def lookup(self, index) -> np.ndarray:
         """Raw weights of global frame indices (fallback where the table has none)."""
@@ -193,14 +228,85 @@ class FrameWeights:
         w[known] = self.table[index[known]]
         return np.where(np.isnan(w), self.fallback, w).astype(np.float32)
 
-    def compute_batch_weights(self, batch: dict):
+    def compute_batch_weights(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """(weights summing to the batch size, batch statistics) for a training batch with an `index`."""
         import torch
 
-        if batch.get("index") is None:  # as LeRobot: uniform weights for a batch without indices
-            size = len(next(iter(batch.values()))) if batch else 1
-            return torch.ones(size, device=self.device), {"raw_mean_weight": 1.0}
-        index = batch["index"]
+        index = batch.get("index")
+        if index is None:  # as LeRobot: uniform weights for a batch without indices
+            size = _batch_size(batch)
+            return (torch.ones(size, device=self._device(batch)),
+                    {"mean_weight": 1.0, "raw_mean_weight": 1.0, "num_zero_weight": 0, "num_full_weight": size})
         w = self.lookup(index.cpu().numpy() if isinstance(index, torch.Tensor) else index)
-        stats = {"raw_mean_weight": float(w.mean()), "num_zero_weight": int((w == 0).sum()),
+        mean = float(w.mean())
+        stats = {"mean_weight": mean, "raw_mean_weight": mean, "num_zero_weight": int((w == 0).sum()),
                  "num_full_weight": int((w == 1).sum())}
-        return awbc.rescale_batch(torch.tensor(w, device=self.device), self.eps), stats
+        return awbc.rescale_batch(torch.tensor(w, device=self._device(batch)), self.eps), stats
+
+    def get_stats(self) -> dict:
+        """The weighting's global statistics: what LeRobot's train script logs (delta_mean, delta_std,
+        num_frames; 0.6 logs every key)."""
+        return dict(self._stats)
+
+    def _device(self, batch: dict):
+        """The given device, else that of the batch's tensors (a CUDA loss needs CUDA weights), else CPU."""
+        if self.device is not None:
+            return self.device
+        tensors = [v for v in batch.values() if hasattr(v, "device") and hasattr(v, "shape")]
+        return tensors[0].device if tensors else "cpu"
+
+
+def _batch_size(batch: dict) -> int:
+    """LeRobot's rule: the first dimension of `action`, `index` or `observation.state`, else of any tensor."""
+    values = [batch[k] for k in ("action", "index", "observation.state") if k in batch] + list(batch.values())
+    return next((int(v.shape[0]) for v in values if getattr(v, "ndim", 0) >= 1), 1)
+
+
+def _table_stats(path: Path, gains: np.ndarray, frames: int) -> dict:
+    """get_stats(): from the awbc_stats.json written beside the table (the statistics the weights were
+    made with, reused ones included), else from the table's own gains."""
+    stats_file = path.parent / STATS_FILE
+    if stats_file.is_file():
+        s = awbc.GainStats.load(stats_file)
+        return {"type": f"arm_{s.rule}", "num_frames": frames, "chunk_size": s.horizon, "delta_mean": s.mean,
+                "delta_std": s.std, "fps": s.fps}
+    valid = gains[~np.isnan(gains)]
+    return {"type": "arm", "num_frames": frames, "delta_mean": float(valid.mean()) if len(valid) else 0.0,
+            "delta_std": float(valid.std()) if len(valid) else 0.0}
+
+
+def _register_with_lerobot() -> None:
+    """Make FrameWeights a virtual subclass of LeRobot's SampleWeighter (v0.6+) when LeRobot is installed:
+    imported here, not at module level, so that arm_ros runs without LeRobot (and its torch pin)."""
+    try:
+        from lerobot.utils.sample_weighting import SampleWeighter
+    except ImportError:
+        return
+    SampleWeighter.register(FrameWeights)
+
+
+def weighted_sampler(weights: str | Path | FrameWeights, dataset, num_samples: int | None = None,
+                     generator: torch.Generator | None = None) -> torch.utils.data.WeightedRandomSampler:
+    """A sampler for LeRobot policies whose forward has no per-sample loss (ACT, diffusion): it draws the
+    dataset's frames, with replacement, with probability proportional to their weight, so the expected
+    gradient of the mean loss is that of the weighted loss LeRobot uses for pi0/pi05/smolvla.
+
+    `weights` is an awbc_weights.parquet (or a FrameWeights); each of the dataset's positions is matched by
+    its global `index`: a LeRobotDataset's `index` column (`dataset.hf_dataset`), else position k is
+    frame k. `num_samples` defaults to the dataset's length (one epoch)."""
+    import torch
+
+    fw = weights if isinstance(weights, FrameWeights) else FrameWeights(weights)
+    w = fw.lookup(_dataset_index(dataset)).astype(np.float64)
+    if not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ArmError("weighted_sampler: the dataset's frames have no positive weight to draw by")
+    return torch.utils.data.WeightedRandomSampler(torch.from_numpy(w), num_samples or len(w), replacement=True,
+                                                  generator=generator)
+
+
+def _dataset_index(dataset) -> np.ndarray:
+    """The global `index` of each of the dataset's positions."""
+    hf = getattr(dataset, "hf_dataset", None)
+    if hf is not None and "index" in hf.column_names:
+        return np.asarray(hf["index"], np.int64)
+    return np.arange(len(dataset))
