@@ -252,7 +252,7 @@ class FrameWeights:
         """The given device, else that of the batch's tensors (a CUDA loss needs CUDA weights), else CPU."""
         if self.device is not None:
             return self.device
-        tensors = [v for v in batch.values() if hasattr(v, "device") and hasattr(v, "shape")]
+        tensors = [v for v in (batch.get("index"), *batch.values()) if hasattr(v, "device") and hasattr(v, "shape")]
         return tensors[0].device if tensors else "cpu"
 
 
