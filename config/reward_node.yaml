@@ -13,7 +13,7 @@ reward_node:
     precision: fp32           # fp32 | bf16 | fp16 (cuda) | int8 (openvino) | auto
     encoder_backend: torch    # torch | openvino (clip checkpoints; int8 needs `arm calibrate` first)
     threads: 0                # encoder + aggregator CPU threads; 0 = all cores but one (camera drivers)
-    task: ""                  # task instruction; empty = the checkpoint's first task
+    task: ""                  # task instruction; empty = the checkpoint's only task (required with several)
     episode_start_topic: ""   # std_msgs/Empty topic that resets progress; empty = none
     compile: false            # torch.compile the encoder at start-up (faster ticks with clip + bf16)
     camera_queue_depth: 10    # subscription queue per camera topic (messages)

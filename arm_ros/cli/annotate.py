@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 from arm_ros.cli.common import (
     add_runtime_args,
     add_sampling_args,
+    add_task_args,
     command,
     naming,
     setup_inference,
+    task_choice,
 )
 from arm_ros.core import awbc, progress
 from arm_ros.pipeline import annotation
@@ -24,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm annotate demos/ --rule rabc --horizon 50 --fps 30 --dataset-episodes my_dataset/ --out out/rabc
   arm annotate fragments/ --fragment --stats-from out/demos --out out/fragments   # on the demos' scale
   arm annotate demos/ --mode causal --out out/causal        # exactly what the live node would publish
+  arm annotate mixed/ --task-map tasks.yaml --out out/mixed  # each bag scored as its own task
   arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo
   arm annotate /shared/fleet/ --ray auto --out /shared/annotations   # on a Ray cluster (arm_ros[ray])""")
     an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
@@ -62,6 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "model must be at paths every node reaches (docs/scaling.md)")
     an.add_argument("--ray-workers", type=int, default=None, metavar="N",
                     help="Ray actors, each holding the model (default: one per GPU, else one per --threads CPUs)")
+    add_task_args(an)
     add_sampling_args(an)
     add_runtime_args(an)
     an.set_defaults(handler=cmd_annotate)
@@ -73,13 +78,14 @@ def cmd_annotate(args: argparse.Namespace) -> int:
 
     from arm_ros.pipeline.annotate import AnnotateOptions, annotate
 
+    choice = task_choice(args)
     engine, preset, sampling = setup_inference(args)
     weights = WeightOptions(horizon=args.horizon, rule=args.rule, kappa=args.kappa, fps=args.fps,
                             stats_from=args.stats_from, dataset_episodes=args.dataset_episodes)
     opts = AnnotateOptions(mode=args.mode, scoring=progress.ScorerSettings(args.progress_mode), weights=weights,
                            fragment=args.fragment,
                            emit_labels=args.label_confidence if args.emit_labels else None,
-                           plots=not args.no_plots, mcap=not args.no_mcap)
+                           plots=not args.no_plots, mcap=not args.no_mcap, tasks=choice)
     annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,
                                      cache_dir=args.cache, runner=_ray_runner(args))
     if annotations:
@@ -94,6 +100,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         every = np.asarray(weights["weight"])
         print(f"weights (--rule {args.rule} --horizon {args.horizon}): {len(every)} frames, mean {every.mean():.3f}, "
               f"{np.mean(every == 0):.1%} at 0, {np.mean(every == 1):.1%} at 1")
+        for task, n in Counter(a.task for a in annotations).items():
+            print(f"task {task!r}: {n} episode{'s' if n > 1 else ''}")
         print(f"{len(annotations)} episodes, {sum(a.success for a in annotations)} predicted successful, "
               f"model {engine.model_id}, outputs in {args.out}/")
     for bag, error in failures.items():

@@ -41,6 +41,23 @@ def add_sampling_args(p: argparse.ArgumentParser, rate_default: float | None = N
                         f"(default: {Sampling.latency_s:g} s)")
 
 
+def add_task_args(p: argparse.ArgumentParser) -> None:
+    """--task and --task-map: which instruction each bag shows, above its labels' and metadata.yaml's
+    (core.tasks has the whole order)."""
+    p.add_argument("--task", default=None, metavar="TEXT",
+                   help="the task instruction of every bag given (wins over --task-map, the labels file's task "
+                        "and the bag's metadata.yaml custom_data.task)")
+    p.add_argument("--task-map", type=Path, default=None, metavar="FILE",
+                   help="YAML or JSON mapping of bag name (or glob over the name or path) to instruction")
+
+
+def task_choice(args: argparse.Namespace):
+    """The TaskChoice of --task and --task-map (a bad map file fails here, before any bag is read)."""
+    from arm_ros.core.tasks import TaskChoice
+
+    return TaskChoice.of(args.task, args.task_map)
+
+
 def add_cache_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=user_cache_dir(),
                    help="decoded-step and feature cache (default: $XDG_CACHE_HOME/arm_ros if absolute, else "

@@ -6,7 +6,15 @@ import logging
 import secrets
 import signal
 
-from arm_ros.cli.common import add_cache_args, add_sampling_args, command, sampling_from, setup_inference
+from arm_ros.cli.common import (
+    add_cache_args,
+    add_sampling_args,
+    add_task_args,
+    command,
+    sampling_from,
+    setup_inference,
+    task_choice,
+)
 from arm_ros.core.errors import ArmError
 from arm_ros.pipeline import annotation
 
@@ -19,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm label demos/ --preset trossen_aloha                 # open the printed URL in a browser
   arm label demos/ --preset trossen_aloha --model models/arm_sim_cnn   # correct the model's suggestions
   arm label demos/ --host 0.0.0.0 --port 8770             # label from another machine (URL carries a token)
+  arm label insertion/ --task "insert the peg into the socket"   # the labels files name the task
 
 keys: + or = progressive, 0 or space stagnant, - regressive, arrows move, shift+arrows select a range
 (then a label key labels all of it), Enter accepts the model's suggestion, Backspace clears, s toggles
@@ -36,6 +45,7 @@ One arm label per folder of bags: a second one over the same folder stops with t
     lb.add_argument("--device", default="cpu", help="with --model: cpu or cuda")
     lb.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     lb.add_argument("--clip-path", default=None, help="override the checkpoint's CLIP path")
+    add_task_args(lb)
     add_sampling_args(lb, rate_default=None)
     add_cache_args(lb)
     lb.set_defaults(handler=cmd_label)
@@ -52,6 +62,7 @@ def cmd_label(args: argparse.Namespace) -> int:
 
     if args.model and args.image_size:
         raise ArmError("--image-size: with --model the frames are the model's own size; give one or the other")
+    tasks = task_choice(args)
     if args.model:
         engine, preset, sampling = setup_inference(args)
     else:
@@ -67,7 +78,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     try:
         session = LabelSession.open(bags or args.paths, preset, sampling,
                                     image_size=tuple(args.image_size or DEFAULT_IMAGE_SIZE),
-                                    cache_dir=args.cache, engine=engine, mode=args.mode)
+                                    cache_dir=args.cache, engine=engine, mode=args.mode, tasks=tasks)
         token = secrets.token_urlsafe(16)
         done = sum(e.labelled() for e in session.episodes)
         total = sum(int(e.labelable.sum()) for e in session.episodes)

@@ -10,9 +10,11 @@ from arm_ros.cli.common import (
     add_cache_args,
     add_runtime_args,
     add_sampling_args,
+    add_task_args,
     command,
     sampling_from,
     setup_inference,
+    task_choice,
 )
 from arm_ros.core import progress
 from arm_ros.core.errors import ArmError
@@ -34,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm train data/my_robot --out models/my_arm --preset trossen_aloha          # cold-start defaults
   arm train data/my_robot --labels out/pseudo/labels --out models/my_arm2    # + pseudo-labels
   arm train demos/ --recipe paper --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
-  arm train data/sim_train --val data/sim_eval --out /tmp/m --epochs 2 --device cuda""")
+  arm train data/sim_train --val data/sim_eval --out /tmp/m --epochs 2 --device cuda
+  arm train data/transfer data/insertion --task-map tasks.yaml --out models/two_tasks   # one model, two tasks""")
     tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
     add_label_args(tr)
     tr.add_argument("--pseudo-weight", type=float, default=LabelOptions.pseudo_weight,
@@ -51,6 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--val", nargs="*", default=[], metavar="PATH", help="held-out bags for per-epoch metrics")
     tr.add_argument("--val-split", type=float, default=0.0, metavar="FRACTION",
                     help="hold out the last FRACTION of the training bags (by name) when --val is not given")
+    add_task_args(tr)
     tr.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
     tr.add_argument("--resume", action="store_true",
                     help="continue an interrupted run from OUT.resume/ (its state after the last finished epoch; "
@@ -103,7 +107,8 @@ def add_optimiser_args(tr: argparse.ArgumentParser) -> None:
 def register_eval(sub: argparse._SubParsersAction) -> None:
     ev = command(sub, "eval", "progress MSE, tri-state accuracy/F1 and success identification on held-out bags", """\
   arm eval data/sim_eval --preset trossen_aloha
-  arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json""")
+  arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json
+  arm eval held_out/ --model models/two_tasks --task-map tasks.yaml     # per task and overall""")
     ev.add_argument("paths", nargs="+", metavar="PATH", help="held-out bags with ground truth beside them")
     add_label_args(ev)
     ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
@@ -114,6 +119,7 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--completion-threshold", type=float, default=progress.ScorerSettings.completion_threshold,
                     help=f"completion probability that counts as complete (default: "
                          f"{progress.ScorerSettings.completion_threshold})")
+    add_task_args(ev)
     add_sampling_args(ev)
     add_runtime_args(ev)
     ev.set_defaults(handler=cmd_eval)
@@ -172,9 +178,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg, tc = model_config(args, preset, recipe), train_config(args, recipe)
     sampling = sampling_from(args, 1.0)
     labels = LabelOptions(args.labels, args.pseudo_weight, args.pseudo_confidence, args.pseudo_regress_confidence)
-    train_eps = load_episodes(args.paths, preset, cfg.image_size, args.cache, sampling=sampling, labels=labels)
+    tasks = task_choice(args)
+    train_eps = load_episodes(args.paths, preset, cfg.image_size, args.cache, sampling=sampling, labels=labels,
+                              tasks=tasks)
     val_eps = load_episodes(args.val, preset, cfg.image_size, args.cache, sampling=sampling,
-                            labels=labels) if args.val else []
+                            labels=labels, tasks=tasks) if args.val else []
     if not args.val and args.val_split > 0:
         n_val = max(1, round(len(train_eps) * args.val_split))
         train_eps, val_eps = train_eps[:-n_val], train_eps[-n_val:]
@@ -193,17 +201,31 @@ def cmd_train(args: argparse.Namespace) -> int:
             print(f"arm: error: no checkpoint written to {args.out}: no epoch gave a finite held-out loss",
                   file=sys.stderr)
             return 1
+    for line in task_lines(args.out, train_eps):
+        log(line)
     print(f"checkpoint: {args.out}")
     return 0
+
+
+def task_lines(checkpoint: Path, episodes: list) -> list[str]:
+    """The tasks the written checkpoint lists, one line each: the instruction, its training episodes and
+    the reconstruction statistics stored for it."""
+    from arm_ros.model.checkpoint import load_config
+
+    cfg, _ = load_config(checkpoint)
+    return [f"task {task!r}: {sum(e.task == task for e in episodes)} episodes, reference "
+            f"{cfg.task_statistics(k)[0]:.1f} steps, regress fraction {cfg.task_statistics(k)[1]:.2f}"
+            for k, task in enumerate(cfg.tasks)]
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from arm_ros.training.dataset import load_episodes
     from arm_ros.training.evaluate import metrics, predict
 
+    choice = task_choice(args)
     engine, preset, sampling = setup_inference(args)
     episodes = load_episodes(args.paths, preset, engine.cfg.image_size, args.cache, sampling=sampling,
-                             labels=LabelOptions(args.labels))
+                             labels=LabelOptions(args.labels), tasks=choice, known=engine.cfg.tasks)
     preds, rate = predict(engine, episodes, progress.ScorerSettings(args.mode, args.completion_threshold), args.cache)
     results = {"ARM": {**metrics(episodes, preds, engine.cfg), "steps_per_s": rate, "model": engine.model_id}}
     if args.baseline:
@@ -214,6 +236,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         results["stage baseline"] = {**metrics(episodes, sp, stage.cfg), "steps_per_s": srate,
                                      "model": stage.model_id}
     print(format_table(results))
+    per_task = results["ARM"]["per_task"]
+    if len(per_task) > 1:
+        names = {f"ARM, task {k + 1}": task for k, task in enumerate(per_task)}
+        print("\n" + "\n".join(f"task {k + 1}: {task}" for k, task in enumerate(per_task)))
+        print(format_table({name: per_task[task] for name, task in names.items()}))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
@@ -230,6 +257,7 @@ def format_table(results: dict) -> str:
             ("success id. SE (successful)", lambda r: f"{100 * r['success_id_SE']:.1f} %"),
             ("success id. FE (failed)", lambda r: f"{100 * r['success_id_FE']:.1f} %"),
             ("throughput (steps/s)", lambda r: f"{r['steps_per_s']:.1f}")]
+    rows = [row for row in rows if row[0] != "throughput (steps/s)" or all("steps_per_s" in results[n] for n in names)]
     width = max(len(r[0]) for r in rows)
     lines = [f"{'':{width}}  " + "  ".join(f"{n:>22}" for n in names)]
     for label, fn in rows:

@@ -15,6 +15,8 @@ or `<bag>.truth.json` (the sim's ground truth, a superset). Keys:
                                 1[progress >= 1 - eps] in successful episodes (paper eq. 3)
     completion [0|1] optional   explicit completion target per tick, used when progress is absent
     confidence [float] optional the model's probability of each pseudo-label (null where unlabelled)
+    task       str optional     the task instruction the episode shows (`arm label --task`; core.tasks
+                                says where else it can come from); files without it still load
 
 What a person gives is a tri-state per second and a success flag. Without `progress` or
 `completion`, the completion target of a successful episode is derived from the labels
@@ -52,6 +54,7 @@ class EpisodeLabels:
     source: str
     confidence: np.ndarray | None = None  # (N-1,) float32 for pseudo-labels, NaN where unlabelled
     path: Path | None = None  # the file the labels came from
+    task: str | None = None  # the instruction, when the file names one (core.tasks)
 
     UNLABELLED = -2
 
@@ -86,6 +89,19 @@ def labels_path(bag: Path) -> Path | None:
     """The labels file beside a bag, if it has one (`.labels.json` wins over `.truth.json`)."""
     found = candidate_paths(bag)
     return found[0] if found else None
+
+
+def labels_task(bag: Path, label_dirs: Sequence[Path] = ()) -> str | None:
+    """The task instruction the bag's labels files name: the first that names one, in `candidate_paths`'
+    order (commands that only read a bag's task, like `arm annotate`, need no valid labels otherwise)."""
+    for path in candidate_paths(bag, label_dirs):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # not a labels file: whoever trains on it says so
+        if isinstance(data, dict) and data.get("task") is not None:
+            return _task(path, data)
+    return None
 
 
 def _read(path: Path) -> dict:
@@ -134,12 +150,21 @@ def load_labels(path: Path, completion_eps: float = 1e-3) -> EpisodeLabels:
         completion = completion_from_labels(labels, success)
     return EpisodeLabels(str(data.get("episode", path.name.split(".")[0])), tick_ns, labels, success,
                          np.nan_to_num(completion), progress, source,
-                         _per_tick(path, data, "confidence", len(tick_ns) - 1), path)
+                         _per_tick(path, data, "confidence", len(tick_ns) - 1), path, _task(path, data))
+
+
+def _task(path: Path, data: dict) -> str | None:
+    """The optional `task` field: non-empty text, or absent (null) in older files."""
+    task = data.get("task")
+    if task is not None and (not isinstance(task, str) or not task.strip()):
+        raise ArmError(f"{path}: task must be a non-empty instruction, got {task!r}")
+    return task
 
 
 def write_labels(path: Path, episode: str, tick_ns, labels, success: bool, source: str,
-                 progress=None, completion=None, confidence=None) -> Path:
-    """Write a labels file atomically; `labels` may hold None for unlabelled intervals."""
+                 progress=None, completion=None, confidence=None, task: str | None = None) -> Path:
+    """Write a labels file atomically; `labels` may hold None for unlabelled intervals, `task` names the
+    instruction (omitted when None)."""
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     body = {"format": LABELS_FORMAT, "episode": episode, "source": source,
@@ -149,6 +174,8 @@ def write_labels(path: Path, episode: str, tick_ns, labels, success: bool, sourc
         body["progress"] = [round(float(p), 4) for p in progress]
     if completion is not None:
         body["completion"] = [int(c) for c in completion]
+    if task is not None:
+        body["task"] = task
     if confidence is not None:
         body["confidence"] = [None if c is None or np.isnan(c) else round(float(c), 4) for c in confidence]
     with atomic_path(path) as tmp:

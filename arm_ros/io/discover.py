@@ -12,12 +12,13 @@ does, are skipped: they belong to a bag, they are not one.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from arm_ros.core.errors import BagError
 from arm_ros.core.labels import SUFFIXES as LABELS_SUFFIXES
+from arm_ros.core.tasks import TaskChoice, resolve_task
 from arm_ros.core.time import NS
 from arm_ros.io.storage import COMPRESSED_SUFFIXES, STORAGE_SUFFIXES, file_span
 
@@ -159,3 +160,33 @@ def _folder_bags(folder: Path) -> list[Path]:
         if child.is_dir():
             found.extend(find_bags([child]))
     return found
+
+
+def metadata_task(bag: Path) -> str | None:
+    """The task instruction a rosbag2 bag carries in its metadata.yaml (`rosbag2_bagfile_information:
+    custom_data: {task: ...}`, a str -> str map rosbag2 keeps for users), or None: no metadata.yaml,
+    no custom_data or no task in it. A storage file counts as its directory's bag when that directory's
+    metadata.yaml lists it."""
+    import yaml
+
+    meta = bag / METADATA if bag.is_dir() else bag.parent / METADATA
+    if not meta.is_file():
+        return None
+    try:
+        info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information") or {}
+    except (OSError, AttributeError, yaml.YAMLError) as exc:
+        raise BagError(f"{meta}: unreadable metadata ({' '.join(str(exc).split())})") from None
+    if bag.is_file() and bag.name not in [Path(p).name for p in info.get("relative_file_paths") or []]:
+        return None
+    custom = info.get("custom_data") or {}
+    task = custom.get("task") if isinstance(custom, dict) else None
+    if task is not None and (not isinstance(task, str) or not task.strip()):
+        raise BagError(f"{meta}: custom_data.task must be a non-empty instruction, got {task!r}")
+    return task
+
+
+def bag_task(bag: Path, choice: TaskChoice, known: Sequence[str], labels_task: str | None = None,
+             required: bool = True) -> str | None:
+    """The bag's task instruction by core.tasks' rule: `choice` (--task, --task-map), `labels_task`
+    (its labels file's), its metadata.yaml's, else the only one of `known` (the checkpoint's tasks)."""
+    return resolve_task(bag_name(bag), str(bag), choice, labels_task, lambda: metadata_task(bag), known, required)

@@ -4,7 +4,9 @@ Frames come from the one sampler (`pipeline.cache.read_steps` with the preset's 
 encoder's image size), so a label typed for interval i is about exactly the two ticks the model is
 trained on, and the file's `tick_ns` are the sampler's ticks, which `arm train` checks. Labels are
 written with `core.labels.write_labels` (source "human") to `<bag>.labels.json` beside the bag,
-where `labels_path()` finds them; the bag itself is only read.
+where `labels_path()` finds them; the bag itself is only read. The file names the episode's task
+instruction when one is known (`arm label --task`/`--task-map`, the file's own, the bag's metadata.yaml,
+or the model's only task: core.tasks), and the model's suggestions are scored as that task.
 
 Each episode's revision is the sha256 of its labels file ("absent" without one): a save names the
 revision it changed and is refused with the current labels when the file moved on since (another tab,
@@ -27,11 +29,12 @@ from tqdm import tqdm
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.images import encode_png
-from arm_ros.core.labels import EpisodeLabels, load_labels, write_labels
+from arm_ros.core.labels import EpisodeLabels, labels_task, load_labels, write_labels
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
-from arm_ros.io.discover import bag_name, find_bags
+from arm_ros.core.tasks import TaskChoice
+from arm_ros.io.discover import bag_name, bag_task, find_bags
 from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.pipeline.cache import EpisodeSteps, encode_cached, read_steps
 
@@ -67,6 +70,7 @@ class LabelEpisode:
     labels: list[int | None]  # (N-1,) per interval (tick i, tick i+1]
     success: bool
     suggestion: EpisodeAnnotation | None = None  # the model's outputs, when a model is given
+    task: str | None = None  # the instruction written with the labels (core.tasks); None: none known
 
     @property
     def labelable(self) -> np.ndarray:
@@ -143,7 +147,7 @@ class LabelSession:
     @classmethod
     def open(cls, paths: Sequence[str | Path], preset: Preset, sampling: Sampling, *,
              image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, cache_dir: Path | None = None,
-             engine: Engine | None = None, mode: str = "mimo") -> LabelSession:
+             engine: Engine | None = None, mode: str = "mimo", tasks: TaskChoice = TaskChoice()) -> LabelSession:
         """Decode every bag (with a progress bar), run the model over it if given, and resume its labels."""
         if mode not in MODES:
             raise ArmError(f"mode must be one of {MODES}, got {mode!r}")
@@ -157,19 +161,20 @@ class LabelSession:
             image_size = engine.cfg.image_size
         session = cls([], preset, sampling, tuple(image_size), cache_dir, engine.model_id if engine else None)
         for bag in tqdm(bags, desc="decoding", unit="bag"):
-            session.episodes.append(session._load(bag, engine, mode))
+            session.episodes.append(session._load(bag, engine, mode, tasks))
         return session
 
-    def _load(self, bag: Path, engine: Engine | None, mode: str) -> LabelEpisode:
+    def _load(self, bag: Path, engine: Engine | None, mode: str, tasks: TaskChoice) -> LabelEpisode:
         steps = read_steps(bag, self.preset, self.image_size, self.sampling, cache_dir=self.cache_dir)
         if len(steps) < 2:
             raise ArmError(f"{bag}: {len(steps)} tick(s) at {self.sampling.rate_hz:g} Hz; nothing to label")
         if not steps.valid.any():
             raise ArmError(f"{bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-        suggestion = predict(engine, steps, mode, self.cache_dir) if engine is not None else None
+        task = bag_task(bag, tasks, engine.cfg.tasks if engine else (), labels_task(bag), required=engine is not None)
+        suggestion = predict(engine, steps, mode, self.cache_dir, task) if engine is not None else None
         episode = LabelEpisode(bag, bag_name(bag), labels_dest(bag), steps.key, steps.tick_ns, steps.valid,
                                steps.state, list(steps.warnings), [None] * (len(steps) - 1),
-                               bool(suggestion.success) if suggestion is not None else False, suggestion)
+                               bool(suggestion.success) if suggestion is not None else False, suggestion, task)
         _resume(episode)
         self._remember(len(self.episodes), steps)
         return episode
@@ -243,17 +248,19 @@ class LabelSession:
                 why = ("no If-Match: say which revision of the labels this save changes" if if_match is None else
                        f"{episode.dest} changed since it was loaded (another tab or program saved it)")
                 raise Conflict(why, theirs, their_success, etag)
-            write_labels(episode.dest, episode.name, episode.tick_ns, labels, success, "human")
+            write_labels(episode.dest, episode.name, episode.tick_ns, labels, success, "human", task=episode.task)
             episode.labels, episode.success = list(labels), success
             return episode, revision(episode.dest)
 
 
-def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | None) -> EpisodeAnnotation:
-    """The model's outputs for one bag through `arm annotate`'s own `annotate_episodes`."""
+def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | None,
+            task: str | None = None) -> EpisodeAnnotation:
+    """The model's outputs for one bag, scored as `task`, through `arm annotate`'s own `annotate_episodes`."""
     from arm_ros.pipeline.annotate import AnnotateOptions, EncodedEpisode, annotate_episodes  # torch: with a model
 
     feats = encode_cached(engine.encoder, steps.images, steps.key, cache_dir)
-    (annotation,) = annotate_episodes(engine, [EncodedEpisode(steps.name, steps, feats)], AnnotateOptions(mode=mode))
+    (annotation,) = annotate_episodes(engine, [EncodedEpisode(steps.name, steps, feats, task=task)],
+                                      AnnotateOptions(mode=mode))
     return annotation
 
 

@@ -35,7 +35,8 @@ class ModelConfig:
     n_layers: int = 8
     n_heads: int = 8
     dropout: float = 0.1
-    # task instructions: for cnn a learned embedding per task; for clip the text tower's embedding
+    # task instructions: for cnn a learned embedding per task; for clip the text tower's embedding.
+    # `arm train` sets them to the instructions of its training episodes (core.tasks), sorted
     tasks: tuple[str, ...] = ("transfer the cube from the right gripper to the left gripper",)
     # normalisation and reconstruction statistics measured on the training set
     state_mean: tuple[float, ...] = field(default_factory=lambda: (0.0,) * STATE_DIM)
@@ -43,6 +44,17 @@ class ModelConfig:
     ref_progress_steps: float = 10.0  # mean number of progressive steps in successful episodes
     regress_fraction: float = 0.5  # mean fraction of the progress lost in one regressive step
     anchor_hold: int = 2  # consecutive confident ticks that anchor progress at 1 (core.progress)
+    # the two above per task, in `tasks` order (a task three times as long needs its own step count);
+    # empty in checkpoints from before tasks were learned: the pooled pair then applies to every task
+    task_ref_progress_steps: tuple[float, ...] = ()
+    task_regress_fractions: tuple[float, ...] = ()
+
+    def task_statistics(self, index: int | None) -> tuple[float, float]:
+        """(reference step count, regress fraction) of the task at `index`; the pooled pair for an
+        instruction outside `tasks` (None: a clip model scoring a new one) or an old checkpoint."""
+        if index is None or not self.task_ref_progress_steps:
+            return self.ref_progress_steps, self.regress_fraction
+        return self.task_ref_progress_steps[index], self.task_regress_fractions[index]
 
     def __post_init__(self) -> None:
         self.image_size = tuple(self.image_size)
@@ -86,6 +98,19 @@ class ModelConfig:
             out.append(f"ref_progress_steps must be positive, got {self.ref_progress_steps!r}")
         if not 0 <= self.regress_fraction <= 1:
             out.append(f"regress_fraction must be in [0, 1], got {self.regress_fraction!r}")
+        return out + self._task_problems()
+
+    def _task_problems(self) -> list[str]:
+        out = []
+        if len(set(self.tasks)) != len(self.tasks) or not all(isinstance(t, str) and t.strip() for t in self.tasks):
+            out.append(f"tasks must be distinct non-empty instructions, got {list(self.tasks)!r}")
+        per_task = (len(self.task_ref_progress_steps), len(self.task_regress_fractions))
+        if per_task != (0, 0) and per_task != (len(self.tasks),) * 2:
+            out.append(f"task_ref_progress_steps and task_regress_fractions need one value per task "
+                       f"({len(self.tasks)}) or none, got {per_task[0]} and {per_task[1]}")
+        elif not all(r > 0 for r in self.task_ref_progress_steps) or \
+                not all(0 <= f <= 1 for f in self.task_regress_fractions):
+            out.append("task_ref_progress_steps must be positive and task_regress_fractions in [0, 1]")
         return out
 
     def to_dict(self) -> dict:

@@ -4,7 +4,8 @@
   exist (the sim, the bundled default); the instruction maps through a learned embedding per task.
 - `clip`: CLIP ViT-B/32, frozen, loaded from a local path (a Hugging Face model directory in the
   `openai/clip-vit-base-patch32` layout, or an OpenCLIP checkpoint file, see `openclip.py`);
-  vision tower for images, text tower for the instruction.
+  vision tower for images, text tower for the instruction, which may be one the checkpoint was not
+  trained on (`ClipEncoder.add_task`).
 
 `encode(images)` takes uint8 frames (N, cameras, H, W, 3) at `image_size` and returns one feature
 vector per step (N, feature_dim): the per-camera features concatenated, so each step is encoded
@@ -70,11 +71,22 @@ class ClipEncoder(nn.Module):
         self.task_dim = dim
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
-        tokens = self.tokenizer(list(cfg.tasks), padding=True, return_tensors="pt")
-        with torch.no_grad():
-            text = self.clip.get_text_features(**tokens)
-        text = text if isinstance(text, torch.Tensor) else text.pooler_output
-        self.register_buffer("task_features", text / text.norm(dim=-1, keepdim=True), persistent=False)
+        self.register_buffer("task_features", self.embed_text(list(cfg.tasks)), persistent=False)
+
+    @torch.no_grad()
+    def embed_text(self, texts: list[str]) -> torch.Tensor:
+        """The text tower's unit-norm embedding of each instruction (float32, (len(texts), task_dim))."""
+        tokens = self.tokenizer(texts, padding=True, truncation=True, return_tensors="pt")
+        text = self.clip.get_text_features(**{k: v.to(self.mean.device) for k, v in tokens.items()})
+        text = (text if isinstance(text, torch.Tensor) else text.pooler_output).float()
+        return text / text.norm(dim=-1, keepdim=True)
+
+    def add_task(self, instruction: str) -> int:
+        """Embed an instruction the checkpoint was not trained on and return its task index: what lets a
+        clip model score a new task without retraining (how well that works: docs/training.md)."""
+        features = self.embed_text([instruction]).to(self.task_features.dtype)
+        self.task_features = torch.cat([self.task_features, features])
+        return len(self.task_features) - 1
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:

@@ -41,6 +41,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Empty
 from std_srvs.srv import Trigger
 
+from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import CAMERAS, DEFAULT_PRESET, load_preset
 from arm_ros.core.resources import resolve_model
 from arm_ros.core.sampling import Record, Sampling, Tick, TickSampler
@@ -85,7 +86,8 @@ PARAMS = [
           "needs `arm calibrate BAGS --model M` first)"),
     Param("threads", 0, "CPU threads of the encoder and aggregator (torch and OpenVINO); 0 = all cores but one, "
           "which the camera drivers keep", 0, 1024),
-    Param("task", "", "task instruction; empty = the checkpoint's first task"),
+    Param("task", "", "task instruction; empty = the checkpoint's only task (required when it has several). One "
+          "the checkpoint does not know is refused (cnn) or embedded by CLIP's text tower, with a warning (clip)"),
     Param("episode_start_topic", "", "std_msgs/Empty topic that starts a new episode; empty = none"),
     Param("compile", False, "torch.compile the encoder at start-up (faster ticks with clip + bf16)"),
     Param("camera_queue_depth", 10, "subscription queue per camera topic, in messages", 1, 10000),
@@ -106,6 +108,11 @@ def make_engine(p: Mapping[str, object], log) -> Engine:  # noqa: ANN001 - an rc
                          task=p["task"] or None, compile=p["compile"], encoder_backend=p["encoder_backend"])
     for note in engine.encoder.notes:  # what auto picked, what the equivalence gate refused
         log.info(note)
+    if engine.default_task is None:
+        raise ArmError(f"{engine.model_path}: parameter task is empty and the checkpoint has {len(engine.cfg.tasks)} "
+                       f"tasks: set it to one of {list(engine.cfg.tasks)}")
+    if engine.default_task.note:  # a clip model scoring an instruction it was not trained on
+        log.warning(engine.default_task.note)
     return engine
 
 

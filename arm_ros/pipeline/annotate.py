@@ -35,12 +35,13 @@ from tqdm import tqdm
 
 from arm_ros.core.atomic import clean_stale_temps
 from arm_ros.core.errors import ArmError
-from arm_ros.core.labels import write_labels
+from arm_ros.core.labels import labels_task, write_labels
 from arm_ros.core.presets import Preset
 from arm_ros.core.progress import anchor_tick, reconstruct_predictions
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
-from arm_ros.io.discover import bag_name, find_bags
+from arm_ros.core.tasks import TaskChoice
+from arm_ros.io.discover import bag_name, bag_task, find_bags
 from arm_ros.io.fragments import fragment_start
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
@@ -66,6 +67,7 @@ class AnnotateOptions:
     weights: WeightOptions = field(default_factory=WeightOptions)  # the per-frame weights (pipeline.weights)
     fragment: bool = False  # DAgger fragments: start at the sidecar's progress_before, not at the task's beginning
     emit_labels: float | None = None  # confidence threshold for pseudo-labels, None = do not emit
+    tasks: TaskChoice = field(default_factory=TaskChoice)  # --task and --task-map (core.tasks)
     plots: bool = True
     mcap: bool = True
     batch_bags: int = 8  # bags per MIMO forward batch
@@ -73,17 +75,20 @@ class AnnotateOptions:
 
 @dataclass(frozen=True)
 class EncodedEpisode:
-    """One episode ready for the model: its name, its steps, their features (N, D) and the progress it
-    starts from (a fragment's progress_before; 0 for a whole episode)."""
+    """One episode ready for the model: its name, its steps, their features (N, D), the progress it
+    starts from (a fragment's progress_before; 0 for a whole episode) and its task instruction (None:
+    the engine's default task)."""
 
     name: str
     steps: EpisodeSteps
     features: np.ndarray
     start: float = 0.0
+    task: str | None = None
 
 
 def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, opts: AnnotateOptions,
-                       start: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                       start: float = 0.0, task: str | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The live node's computation over a recorded episode, through the node's own scorer (CausalScorer,
     built with the same settings): one window per valid tick, restarted after a gap."""
     n = len(steps)
@@ -91,7 +96,7 @@ def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, o
     completion = np.full(n, np.nan, np.float32)
     progress = np.zeros(n, np.float32)
     window_start = np.arange(n, dtype=np.int64)
-    scorer = CausalScorer(engine, opts.scoring)
+    scorer = CausalScorer(engine, opts.scoring, task)
     scorer.reset(start)  # a fragment starts where the policy left the task (progress_before)
     for t in range(n):
         if steps.valid[t]:
@@ -104,15 +109,18 @@ def causal_predictions(engine: Engine, feats: np.ndarray, steps: EpisodeSteps, o
 
 
 def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSteps]], opts: AnnotateOptions,
-                     starts: Sequence[float] | None = None
+                     starts: Sequence[float] | None = None, tasks: Sequence[str | None] | None = None
                      ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """MIMO outputs and progress of each episode, scored as its own task (`tasks`; None: the default
+    task): the network sees the task's index, the reconstruction uses the task's statistics."""
     out = []
-    raw = engine.mimo([(f, s.state, s.valid) for f, s in batch])
-    for (_, steps), (interval, comp), start in zip(batch, raw, starts or [0.0] * len(batch)):
+    infos = [engine.task_of(t) for t in (tasks or [None] * len(batch))]
+    raw = engine.mimo([(f, s.state, s.valid) for f, s in batch], [i.index for i in infos])
+    for (_, steps), (interval, comp), start, info in zip(batch, raw, starts or [0.0] * len(batch), infos):
         n = len(steps)
         probs = np.full((n, 3), np.nan, np.float32)
         probs[1:] = interval
-        progress = reconstruct_predictions(interval, comp, engine.cfg.ref_progress_steps, engine.cfg.regress_fraction,
+        progress = reconstruct_predictions(interval, comp, info.ref_steps, info.regress_fraction,
                                            opts.scoring.progress_mode, opts.scoring.completion_threshold,
                                            engine.cfg.anchor_hold, opts.fragment, start)
         out.append((probs, comp, progress, window_starts(steps.valid, engine.cfg.window)))
@@ -127,38 +135,39 @@ def annotate_episodes(engine: Engine, episodes: Sequence[EncodedEpisode], opts: 
     suggestions and `arm eval` cannot drift apart."""
     if opts.mode == "mimo":
         results = mimo_predictions(engine, [(e.features, e.steps) for e in episodes], opts,
-                                   [e.start for e in episodes])
+                                   [e.start for e in episodes], [e.task for e in episodes])
     else:
-        results = [causal_predictions(engine, e.features, e.steps, opts, e.start) for e in episodes]
-    return [EpisodeAnnotation.of_steps(e.name, e.steps, *r, opts.scoring.completion_threshold)
-            for e, r in zip(episodes, results)]
+        results = [causal_predictions(engine, e.features, e.steps, opts, e.start, e.task) for e in episodes]
+    return [EpisodeAnnotation.of_steps(e.name, e.steps, *r, opts.scoring.completion_threshold,
+                                       engine.task_of(e.task).instruction) for e, r in zip(episodes, results)]
 
 
 # bumped whenever the same bag, model and options would annotate differently (the resume key below)
-PART_VERSION = 2
+PART_VERSION = 3
 
 
 def _part_key(bag: Path, engine: Engine, preset: Preset, opts: AnnotateOptions, sampling: Sampling,
-              start: float = 0.0) -> str:
+              start: float = 0.0, task: str | None = None) -> str:
     """The key of a finished bag's part file: an earlier run's part is reused only if everything that
     decides its annotation is the same. The steps key covers the bag's files, the preset, the image
     size, the sampling and the reader's version; model_id the weights, config and CLIP's weights;
-    encoder.id the precision and the encoder it ran."""
+    encoder.id the precision and the encoder it ran; `task` the instruction it is scored as."""
     blob = json.dumps([steps_key(bag, preset, tuple(engine.cfg.image_size), sampling), PART_VERSION,
                        engine.model_id, engine.encoder.id, opts.mode, opts.scoring.progress_mode,
-                       opts.scoring.completion_threshold, opts.fragment, start], sort_keys=True)
+                       opts.scoring.completion_threshold, opts.fragment, start, task], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
 @dataclass(frozen=True)
 class BagJob:
-    """One bag still to annotate: the bag, its episode name, the part file that marks it done, and the
-    progress it starts from (a fragment's progress_before; 0 for a whole episode)."""
+    """One bag still to annotate: the bag, its episode name, the part file that marks it done, the
+    progress it starts from (a fragment's progress_before; 0 for a whole episode) and its task."""
 
     bag: Path
     name: str
     part: Path
     start: float = 0.0
+    task: str | None = None
 
 
 # (jobs, engine, preset, opts, sampling, cache_dir) -> (job, annotation or error message) per job
@@ -179,7 +188,7 @@ def annotate_jobs(jobs: Sequence[BagJob], engine: Engine, preset: Preset, opts: 
                 steps, feats = read_encoded(job.bag, preset, engine.encoder, sampling, cache_dir=cache_dir)
                 if not steps.valid.any():
                     raise ArmError(f"{job.bag}: no valid tick ({steps.warnings[0] if steps.warnings else 'empty'})")
-                group.append((job, EncodedEpisode(job.name, steps, feats, job.start)))
+                group.append((job, EncodedEpisode(job.name, steps, feats, job.start, job.task)))
             except ArmError as exc:
                 yield job, str(exc)
         annotations = annotate_episodes(engine, [episode for _, episode in group], opts)
@@ -192,14 +201,24 @@ def _resume(bags: list[Path], names: list[str], parts: Path, engine: Engine, pre
     """The bags finished by an earlier run (their part file exists) and the jobs still to do."""
     done: dict[str, EpisodeAnnotation] = {}
     todo = []
-    for bag, name in zip(bags, names):
+    for bag, name, task in zip(bags, names, _bag_tasks(bags, engine, opts.tasks)):
         start = _fragment_start(bag) if opts.fragment else 0.0
-        part = parts / f"{name}.{_part_key(bag, engine, preset, opts, sampling, start)}.npz"
+        part = parts / f"{name}.{_part_key(bag, engine, preset, opts, sampling, start, task)}.npz"
         if part.is_file():
             done[name] = EpisodeAnnotation.load(part)
         else:
-            todo.append(BagJob(bag, name, part, start))
+            todo.append(BagJob(bag, name, part, start, task))
     return done, todo
+
+
+def _bag_tasks(bags: list[Path], engine: Engine, choice: TaskChoice) -> list[str]:
+    """Each bag's instruction (core.tasks' rule), all checked against the model before any bag is
+    annotated: a cnn model refuses an instruction it does not know, a clip model warns once per one."""
+    tasks = [bag_task(bag, choice, engine.cfg.tasks, labels_task(bag)) for bag in bags]
+    for task in dict.fromkeys(tasks):
+        if note := engine.task_of(task).note:
+            log.warning("%s", note)
+    return tasks
 
 
 def _fragment_start(bag: Path) -> float:
@@ -328,4 +347,4 @@ def emit_pseudo_labels(path: Path, a: EpisodeAnnotation, confidence: float, hold
     if a.success and anchor is not None:
         completion[anchor:] = 1
     return write_labels(path, a.episode, a.tick_ns, labels, a.success, "pseudo", completion=completion,
-                        confidence=np.where(known, np.nan_to_num(probs).max(1), np.nan))
+                        confidence=np.where(known, np.nan_to_num(probs).max(1), np.nan), task=a.task or None)

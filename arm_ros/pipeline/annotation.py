@@ -37,14 +37,16 @@ class EpisodeAnnotation:
     frame_ns: np.ndarray  # control frame stamps
     warnings: list[str] = field(default_factory=list)
     completion_threshold: float = 0.5  # the completion threshold the annotation was made with
+    task: str = ""  # the instruction the episode was scored as (core.tasks); "" when none was named
 
     @classmethod
     def of_steps(cls, name: str, steps: EpisodeSteps, probs: np.ndarray, completion: np.ndarray,
-                 progress: np.ndarray, window_start: np.ndarray, completion_threshold: float) -> EpisodeAnnotation:
+                 progress: np.ndarray, window_start: np.ndarray, completion_threshold: float,
+                 task: str = "") -> EpisodeAnnotation:
         """The annotation of `steps` from the model's per-tick outputs: the ticks, validity and stamps are
         the steps' own, so every producer (annotate, the labeller, eval) builds it the same way."""
         return cls(name, steps.tick_ns, steps.valid, probs, completion, progress, window_start, steps.newest_ns,
-                   steps.frame_ns, list(steps.warnings), completion_threshold)
+                   steps.frame_ns, list(steps.warnings), completion_threshold, task)
 
     @property
     def advantage(self) -> np.ndarray:
@@ -64,14 +66,15 @@ class EpisodeAnnotation:
             np.savez(f, episode=self.episode, tick_ns=self.tick_ns, valid=self.valid, probs=self.probs,
                      completion=self.completion, progress=self.progress, window_start=self.window_start,
                      newest_ns=self.newest_ns, frame_ns=self.frame_ns, warnings=np.array(self.warnings, dtype=str),
-                     completion_threshold=self.completion_threshold)
+                     completion_threshold=self.completion_threshold, task=self.task)
 
     @classmethod
     def load(cls, path: Path) -> EpisodeAnnotation:
         with np.load(path, allow_pickle=False) as z:
             return cls(str(z["episode"]), z["tick_ns"], z["valid"], z["probs"], z["completion"], z["progress"],
                        z["window_start"], z["newest_ns"], z["frame_ns"], list(z["warnings"]),
-                       float(z["completion_threshold"]) if "completion_threshold" in z else 0.5)
+                       float(z["completion_threshold"]) if "completion_threshold" in z else 0.5,
+                       str(z["task"]) if "task" in z else "")
 
 
 def reward_messages(a: EpisodeAnnotation, model_id: str) -> Iterator[tuple[int, object]]:

@@ -416,7 +416,7 @@ def select_encoder(model: ArmModel, checkpoint: str | Path, *, device: str = "cp
     passes the equivalence gate (scored for the task `task_index`), else torch fp32, the reference.
 
     It prepares the model for that encoder: puts it on `device`, casts a frozen encoder to torch's
-    reduced precision, frees torch's CLIP once OpenVINO runs the tower (about 600 MB for ViT-B/32)."""
+    reduced precision, frees torch's CLIP vision tower once OpenVINO runs it (about 350 MB for ViT-B/32)."""
     precision, note = resolve_precision(precision, backend, torch.device(device).type)
     if compile and backend != "torch":
         raise ArmError("compile is for the torch backend (OpenVINO compiles its graph itself)")
@@ -429,7 +429,8 @@ def select_encoder(model: ArmModel, checkpoint: str | Path, *, device: str = "cp
         if passed is not None:
             tower, gate = passed
             encoder = OpenVinoEncoder(tower, gate, model, notes)
-            model.encoder.clip = None  # the torch CLIP is not used again
+            # the torch vision tower is not used again; the text tower stays to embed a new instruction
+            model.encoder.clip.vision_model = model.encoder.clip.visual_projection = None
             return encoder
         precision = "fp32"
     return TorchEncoder(model, precision, compile=compile, notes=notes)

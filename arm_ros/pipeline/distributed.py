@@ -121,7 +121,7 @@ class RayRunner:
     def _setup(self, engine: Engine, device: str, preset: Preset, opts: AnnotateOptions, sampling: Sampling,
                cache_dir: str | Path | None) -> WorkerSetup:
         """The driver's engine settings, with absolute paths (workers may run elsewhere)."""
-        task = engine.cfg.tasks[engine.task_index] if engine.cfg.tasks else None
+        task = engine.default_task.instruction if engine.default_task else None
         return WorkerSetup(str(Path(engine.model_path).resolve()), engine.encoder.precision,
                            engine.encoder.backend, engine.cfg.clip_path or None, task, device,
                            self.threads, preset, opts, sampling,

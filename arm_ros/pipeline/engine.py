@@ -14,6 +14,7 @@ first window after a gap, and ArmReward's `window_stamps` list only the window's
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,24 +27,42 @@ from arm_ros.pipeline.backends import AMP, Calibration, model_device, select_enc
 from arm_ros.pipeline.encoding import StepEncoder, StepEncoding, encode
 
 
+@dataclass(frozen=True)
+class EngineTask:
+    """An instruction as the engine scores it: its index into the encoder's task embeddings and the
+    reconstruction statistics of its task (ModelConfig.task_statistics); `note` says why they may not
+    fit (a clip model scoring an instruction it was not trained on), empty otherwise."""
+
+    instruction: str
+    index: int
+    ref_steps: float
+    regress_fraction: float
+    note: str = ""
+
+
 class Engine:
     """One model on one encoder: step features (`encode`, `encoding`) and the aggregator's forward
     passes (`forward`, `mimo`). Loading a checkpoint and choosing the encoder happen before, in
     `load_engine` and `backends.select_encoder`; the feature cache is `pipeline.cache`'s.
 
+    Each episode is scored as its task (`task_of`: the index the network sees and that task's
+    reconstruction statistics); `default_task` serves callers that name none, as the live node does.
+
     `weights_id` (checkpoint.model_id: the weights, config and a frozen encoder's own weights) and
     the encoder's backend, precision and device are kept apart; `model_id` joins them into the
     string every output records."""
 
-    def __init__(self, model: ArmModel, encoder: StepEncoder, *, task_index: int = 0, weights_id: str = "",
+    def __init__(self, model: ArmModel, encoder: StepEncoder, *, task: str | None = None, weights_id: str = "",
                  model_path: str = "") -> None:
         self.model, self.encoder, self.cfg = model, encoder, model.cfg
         self.device = model_device(model)
-        self.task_index = task_index
         self.weights_id = weights_id  # what driver and Ray workers must agree on
         self.model_path = model_path  # recorded in outputs (sarm_progress.parquet's reward_model_path)
         # torch's reduced precision runs the aggregator too; OpenVINO's features meet an fp32 aggregator
         self.amp = AMP.get(encoder.precision) if encoder.backend == "torch" else None
+        self._tasks: dict[str, EngineTask] = {}  # every instruction scored so far (a clip model's new ones too)
+        # the task of episodes that name none (`task`, else the checkpoint's only one; None: must be named)
+        self.default_task = self.task_of(task or self.cfg.tasks[0]) if task or len(self.cfg.tasks) == 1 else None
 
     @property
     def model_id(self) -> str:
@@ -63,35 +82,65 @@ class Engine:
         """An encoding of steps handed over chunk by chunk (see encoding.StepEncoding)."""
         return self.encoder.encoding()
 
+    def task_of(self, instruction: str | None = None) -> EngineTask:
+        """The task `instruction` names (None: the default task). One the checkpoint does not know is
+        refused in one line naming the known ones by a cnn model (its embedding was never trained), and
+        embedded by a clip model's text tower, scored with the pooled statistics (`EngineTask.note`)."""
+        if instruction is None:
+            if self.default_task is None:
+                raise ArmError(f"{self.model_path or 'model'}: no task given and the checkpoint has {len(self.cfg.tasks)}: "
+                               f"name one of {list(self.cfg.tasks)}")
+            return self.default_task
+        if instruction not in self._tasks:
+            self._tasks[instruction] = self._new_task(instruction)
+        return self._tasks[instruction]
+
+    def _new_task(self, instruction: str) -> EngineTask:
+        if instruction in self.cfg.tasks:
+            index = self.cfg.tasks.index(instruction)
+            return EngineTask(instruction, index, *self.cfg.task_statistics(index))
+        if self.model.encoder.trainable:
+            raise ArmError(f"{self.model_path or 'model'}: task {instruction!r} is not one of the checkpoint's tasks "
+                           f"{list(self.cfg.tasks)}")
+        note = (f"task {instruction!r} is not one of the checkpoint's tasks {list(self.cfg.tasks)}: scored by "
+                "CLIP's embedding of it, which the model was not trained on, with the pooled statistics")
+        return EngineTask(instruction, self.model.encoder.add_task(instruction), *self.cfg.task_statistics(None), note)
+
     @torch.no_grad()
-    def forward(self, feats: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, T, D), (B, T, 14) -> interval probabilities (B, T-1, 3), completion probabilities (B, T)."""
+    def forward(self, feats: np.ndarray, states: np.ndarray, tasks: int | Sequence[int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, T, D), (B, T, 14) and the task index of each window (one for all; None: the default
+        task's) -> interval probabilities (B, T-1, 3), completion probabilities (B, T)."""
         f = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32)).to(self.device)
         s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)).to(self.device)
+        index = self.task_of().index if tasks is None else tasks
+        task = torch.as_tensor(np.broadcast_to(np.asarray(index, np.int64), (len(f),)).copy(), device=self.device)
         with torch.autocast(self.device.type, dtype=self.amp or torch.bfloat16, enabled=self.amp is not None):
-            task = torch.full((len(f),), self.task_index, dtype=torch.long, device=self.device)
             interval, completion = self.model(f, s, task)
         return (torch.softmax(interval.float(), -1).cpu().numpy(), torch.sigmoid(completion.float()).cpu().numpy())
 
-    def mimo(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
-             ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Offline MIMO over many episodes at once.
+    def mimo(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+             tasks: Sequence[int] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Offline MIMO over many episodes at once, each scored as its own task.
 
-        Each episode is (features (N, D), states (N, 14), valid (N,)); returns per episode interval
-        probabilities (N-1, 3) and completion (N,), NaN where a tick or interval touches an invalid tick.
+        Each episode is (features (N, D), states (N, 14), valid (N,)), `tasks` the task index of each
+        (None: the default task for all); returns per episode interval probabilities (N-1, 3) and
+        completion (N,), NaN where a tick or interval touches an invalid tick.
         """
         w = self.cfg.window
+        tasks = [self.task_of().index] * len(episodes) if tasks is None else list(tasks)
         windows, owners = [], []  # owners: (episode, first tick, real length)
         for e, (feats, states, valid) in enumerate(episodes):
             for s, n in mimo_windows(valid, w):
                 idx = np.r_[np.arange(s, s + n), np.full(w - n, s + n - 1)]  # pad: repeat the last frame
-                windows.append((feats[idx], states[idx]))
+                windows.append((feats[idx], states[idx], tasks[e]))
                 owners.append((e, s, n))
         results = [(np.full((len(v) - 1, 3), np.nan, np.float32), np.full(len(v), np.nan, np.float32))
                    for _, _, v in episodes]
         for k in range(0, len(windows), 256):
             chunk = windows[k:k + 256]
-            probs, comp = self.forward(np.stack([c[0] for c in chunk]), np.stack([c[1] for c in chunk]))
+            probs, comp = self.forward(np.stack([c[0] for c in chunk]), np.stack([c[1] for c in chunk]),
+                                       [c[2] for c in chunk])
             for (e, s, n), p, c in zip(owners[k:k + 256], probs, comp):
                 results[e][0][s:s + n - 1] = p[:n - 1]
                 first = 0 if np.isnan(results[e][1][s]) else 1  # a shared first frame keeps the longer context
@@ -103,7 +152,8 @@ def load_engine(model_path: str | Path, *, device: str = "cpu", threads: int | N
                 clip_path: str | None = None, expect: dict | None = None, compile: bool = False,
                 task: str | None = None, encoder_backend: str = "torch", calibration: Calibration | None = None,
                 kind: str = ARM_KIND) -> Engine:
-    """The Engine of the checkpoint at `model_path` (of `kind`: checkpoint.check_kind). `precision`: fp32,
+    """The Engine of the checkpoint at `model_path` (of `kind`: checkpoint.check_kind), `task` its default
+    task (Engine.task_of: a cnn model refuses one it does not know). `precision`: fp32,
     bf16, fp16 (CUDA), int8 (openvino) or auto; `encoder_backend`: torch or openvino (a CLIP encoder's
     tower; int8 is calibrated on `calibration`'s frames when no calibrated graph is cached). See
     pipeline.backends for auto, the gate and the fallbacks."""
@@ -111,12 +161,12 @@ def load_engine(model_path: str | Path, *, device: str = "cpu", threads: int | N
         torch.set_num_threads(threads)
     model = load_checkpoint(model_path, expect=expect, clip_path=clip_path, kind=kind)
     weights_id = model_id(model_path, model)  # before the encoder is cast or freed: covers CLIP's weights too
-    if task and task not in model.cfg.tasks:
+    if task and task not in model.cfg.tasks and model.encoder.trainable:  # refused before the encoder is built
         raise ArmError(f"{model_path}: task {task!r} is not one of the checkpoint's tasks {list(model.cfg.tasks)}")
-    task_index = model.cfg.tasks.index(task) if task else 0
+    gate_task = model.cfg.tasks.index(task) if task in model.cfg.tasks else 0  # the gate compares one task's outputs
     encoder = select_encoder(model, model_path, device=device, precision=precision, backend=encoder_backend,
-                             threads=threads, calibration=calibration, compile=compile, task_index=task_index)
-    return Engine(model, encoder, task_index=task_index, weights_id=weights_id, model_path=str(model_path))
+                             threads=threads, calibration=calibration, compile=compile, task_index=gate_task)
+    return Engine(model, encoder, task=task, weights_id=weights_id, model_path=str(model_path))
 
 
 def mimo_windows(valid: np.ndarray, window: int) -> list[tuple[int, int]]:

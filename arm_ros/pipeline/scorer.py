@@ -40,11 +40,13 @@ class _Step:
 class CausalScorer:
     """Push one valid step per tick, get its `Score`; `reset` at an episode boundary."""
 
-    def __init__(self, engine: Engine, settings: ScorerSettings = ScorerSettings()) -> None:
+    def __init__(self, engine: Engine, settings: ScorerSettings = ScorerSettings(), task: str | None = None) -> None:
+        """Score as the task `task` (None: the engine's default task, the node's `task` parameter): the
+        index the network sees and that task's reconstruction statistics (Engine.task_of)."""
         cfg = engine.cfg
-        self.engine, self.settings = engine, settings
+        self.engine, self.settings, self.task = engine, settings, engine.task_of(task)
         self.steps: deque[_Step] = deque(maxlen=cfg.window)
-        self.running = RunningProgress(cfg.ref_progress_steps, cfg.regress_fraction, settings.progress_mode,
+        self.running = RunningProgress(self.task.ref_steps, self.task.regress_fraction, settings.progress_mode,
                                        settings.completion_threshold, cfg.anchor_hold)
 
     def reset(self, start: float = 0.0) -> None:
@@ -66,7 +68,7 @@ class CausalScorer:
         self.steps.append(_Step(feature, state, stamp_ns, tick))
         feats = np.stack([s.feature for s in self.steps])[None]
         states = np.stack([s.state for s in self.steps])[None]
-        probs, comp = self.engine.forward(feats, states)
+        probs, comp = self.engine.forward(feats, states, self.task.index)
         newest = probs[0, -1] if len(self.steps) > 1 else None
         completion = float(comp[0, -1])
         progress = self.running.update(newest, completion)

@@ -9,12 +9,16 @@ regressive class: a model trained on a few episodes is rarely sure of a regressi
 so one bar for all leaves every drop unlabelled, and the retrain sees no more regressions than the
 labelled episodes hold. The file must then carry those labels: `arm annotate --emit-labels
 --label-confidence` at or below the lower bar (the file stores each interval's probability).
+
+Each episode carries its task instruction (core.tasks' rule: --task, --task-map, the chosen labels
+file's `task`, the bag's metadata.yaml, else the model's only task); the reconstruction statistics
+are measured per task (`dataset_statistics`).
 """
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +30,9 @@ from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
 from arm_ros.core.progress import accumulate
 from arm_ros.core.sampling import Sampling
-from arm_ros.io.discover import find_bags
+from arm_ros.core.tasks import TaskChoice
+from arm_ros.io.discover import bag_task, find_bags
+from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE
 from arm_ros.pipeline.cache import EpisodeSteps, read_steps
 from arm_ros.training.config import LabelOptions
@@ -42,6 +48,8 @@ class Episode:
     labels: EpisodeLabels
     weight: float = 1.0  # loss weight of the episode's targets (pseudo-labels: LabelOptions.pseudo_weight)
     features: np.ndarray | None = None  # (N, D) step features of a frozen encoder, computed once
+    task: str = ModelConfig.tasks[0]  # the instruction the episode shows (core.tasks)
+    task_index: int = 0  # its index in the model's tasks (`index_tasks`)
 
     @property
     def interval_target(self) -> np.ndarray:
@@ -71,8 +79,11 @@ def choose_labels(bag: Path, opts: LabelOptions) -> EpisodeLabels | None:
 
 def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple[int, int],
                   cache_dir: str | Path | None = None, require_labels: bool = True,
-                  sampling: Sampling = Sampling(), labels: LabelOptions = LabelOptions()) -> list[Episode]:
-    """Every bag under `paths` with its labels; bags without labels are skipped with a warning."""
+                  sampling: Sampling = Sampling(), labels: LabelOptions = LabelOptions(),
+                  tasks: TaskChoice = TaskChoice(), known: Sequence[str] = ModelConfig.tasks) -> list[Episode]:
+    """Every bag under `paths` with its labels and task (`known`: the model's tasks, the last level of
+    core.tasks' rule; training falls back on the default config's one); bags without labels are
+    skipped with a warning."""
     paths = list(paths)
     episodes = []
     for bag in tqdm(find_bags(paths), desc="reading bags", unit="bag", leave=False):
@@ -85,7 +96,8 @@ def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple
         if len(steps.tick_ns) != len(lab.tick_ns) or (steps.tick_ns != lab.tick_ns).any():
             raise ArmError(f"{lab.path}: tick times do not match the bag's {len(steps.tick_ns)} ticks at "
                            f"{sampling.rate_hz:g} Hz (labels made with other sampling settings?)")
-        episodes.append(Episode(bag, steps, lab, labels.pseudo_weight if lab.source == "pseudo" else 1.0))
+        episodes.append(Episode(bag, steps, lab, labels.pseudo_weight if lab.source == "pseudo" else 1.0,
+                                task=bag_task(bag, tasks, known, lab.task)))
     if not episodes:
         raise ArmError(f"no labelled bags in {' '.join(map(str, paths))}")
     return episodes
@@ -140,20 +152,47 @@ def recovery_regress_fraction(episodes: list[Episode]) -> float | None:
     return float(np.mean(found)) if found else None
 
 
-def dataset_statistics(episodes: list[Episode], fraction: float | None = None) -> dict:
-    """Normalisation and reconstruction statistics stored in the checkpoint. The reference step
-    count comes from successful episodes with human/sim labels when there are any (pseudo-labels
-    leave low-confidence intervals unlabelled, which would undercount). The regress fraction is
-    `fraction` if given, else measured on labels with progress, else implied by recovered episodes
-    (`recovery_regress_fraction`), else 0.5."""
-    states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
+def reference_steps(episodes: list[Episode]) -> float | None:
+    """Mean progressive count of the successful episodes, from human/sim labels when there are any
+    (pseudo-labels leave low-confidence intervals unlabelled, which would undercount); None without one."""
     ok = [e for e in episodes if e.labels.success and e.labels.source != "pseudo"]
     ok = ok or [e for e in episodes if e.labels.success]
-    ref = float(np.mean([(e.labels.labels == 1).sum() for e in ok])) if ok else 10.0
-    if fraction is None:
-        fraction = measured_regress_fraction(episodes)
-    if fraction is None:
-        fraction = recovery_regress_fraction(episodes)
+    return max(float(np.mean([(e.labels.labels == 1).sum() for e in ok])), 1.0) if ok else None
+
+
+def regress_fraction(episodes: list[Episode]) -> float | None:
+    """Measured on labels with progress, else implied by recovered episodes; None when neither tells."""
+    found = measured_regress_fraction(episodes)
+    return recovery_regress_fraction(episodes) if found is None else found
+
+
+def episode_tasks(episodes: list[Episode]) -> tuple[str, ...]:
+    """The model's tasks: the episodes' instructions, sorted (the order does not depend on the bags')."""
+    return tuple(sorted({e.task for e in episodes}))
+
+
+def index_tasks(episodes: list[Episode], tasks: Sequence[str]) -> None:
+    """Set each episode's task index in `tasks`; a held-out episode of a task no training episode has
+    is refused (its embedding would be untrained)."""
+    for e in episodes:
+        if e.task not in tasks:
+            raise ArmError(f"{e.bag}: task {e.task!r} is not among the training episodes' tasks {list(tasks)}")
+        e.task_index = list(tasks).index(e.task)
+
+
+def dataset_statistics(episodes: list[Episode], fraction: float | None = None) -> dict:
+    """Normalisation, tasks and reconstruction statistics stored in the checkpoint: the reference step
+    count (`reference_steps`) and the regress fraction (`fraction` if given, else `regress_fraction`)
+    over all episodes, and the same per task, where a task without a successful episode (or whose
+    labels say nothing about regressions) takes the pooled value; 10 steps and 0.5 when nothing tells."""
+    states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
+    ref = reference_steps(episodes) or 10.0
+    rho = regress_fraction(episodes) if fraction is None else fraction
+    rho = DEFAULT_REGRESS_FRACTION if rho is None else rho
+    tasks = episode_tasks(episodes)
+    per_task = [[e for e in episodes if e.task == task] for task in tasks]
+    task_ref = [reference_steps(eps) or ref for eps in per_task]
+    task_rho = [rho if fraction is not None or (own := regress_fraction(eps)) is None else own for eps in per_task]
     return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple((states.std(0) + 1e-3).tolist()),
-            "ref_progress_steps": max(ref, 1.0),
-            "regress_fraction": DEFAULT_REGRESS_FRACTION if fraction is None else fraction}
+            "ref_progress_steps": ref, "regress_fraction": rho, "tasks": tasks,
+            "task_ref_progress_steps": tuple(task_ref), "task_regress_fractions": tuple(task_rho)}

@@ -6,7 +6,9 @@ through the reconstruction, `core.progress.label_progress`, with the model's ref
 and regress fraction: what the labels say, without the sim); tri-state accuracy and per-class F1
 over labelled intervals; success identification on successful (SE) and failed (FE) episodes, an
 episode being called successful when the completion probability of its final state reaches the
-threshold (`core.progress.final_state_success`); throughput.
+threshold (`core.progress.final_state_success`); throughput. Each episode is scored as its own task
+(its index and that task's statistics, for the labels' own progress too); the metrics are given over
+all episodes and per task (`per_task`).
 
 Predictions are `EpisodeAnnotation`s made by `arm annotate`'s own `annotate_episodes` (MIMO), so what
 is scored is what `arm annotate` writes; the stage baseline's come in the same type.
@@ -37,7 +39,7 @@ def predict(engine: Engine, episodes: list[Episode], scoring: ScorerSettings = S
     aggregate and progress)."""
     t0 = time.perf_counter()
     encoded = [EncodedEpisode(e.steps.name, e.steps,
-                              encode_cached(engine.encoder, e.steps.images, e.steps.key, cache_dir))
+                              encode_cached(engine.encoder, e.steps.images, e.steps.key, cache_dir), task=e.task)
                for e in episodes]
     preds = annotate_episodes(engine, encoded, AnnotateOptions(mode="mimo", scoring=scoring))
     n_steps = sum(len(e.steps) for e in episodes)
@@ -67,7 +69,8 @@ def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) ->
         out["sq"] = (p.progress[ok] - e.labels.progress[ok]) ** 2
     if cfg is not None:
         completion = completion_from_labels(e.labels.labels, e.labels.success)
-        own = label_progress(e.labels.labels, completion, cfg.ref_progress_steps, cfg.regress_fraction)
+        ref, rho = cfg.task_statistics(cfg.tasks.index(e.task) if e.task in cfg.tasks else None)
+        own = label_progress(e.labels.labels, completion, ref, rho)
         out["sq_labels"] = (p.progress[ok] - own[ok]) ** 2
     t, probs = e.interval_target, p.probs[1:]
     mask = (t >= 0) & ~np.isnan(probs).any(1)
@@ -75,20 +78,30 @@ def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) ->
 
 
 def metrics(episodes: list[Episode], preds: list[EpisodeAnnotation], cfg: ModelConfig | None = None) -> dict:
-    """Dataset metrics, and per episode the same (`per_episode`); `cfg` (the model's) gives the
-    statistics for the labels' own progress."""
+    """Dataset metrics, the same per task (`per_task`, by instruction) and per episode (`per_episode`);
+    `cfg` (the model's) gives each task's statistics for the labels' own progress."""
     errs = [episode_errors(e, p, cfg) for e, p in zip(episodes, preds)]
-    se = [p.success for e, p in zip(episodes, preds) if e.labels.success]
-    fe = [not p.success for e, p in zip(episodes, preds) if not e.labels.success]
-    y_true = np.concatenate([r["y_true"] for r in errs])
-    y_pred = np.concatenate([r["y_pred"] for r in errs])
-    per_episode = [{"episode": e.labels.episode, "success": e.labels.success, "predicted_success": p.success,
+    per_episode = [{"episode": e.labels.episode, "task": e.task, "success": e.labels.success,
+                    "predicted_success": p.success,
                     "progress_mse": _mse([r["sq"]] if r["sq"] is not None else []),
                     "progress_mse_labels": _mse([r["sq_labels"]] if r["sq_labels"] is not None else []),
                     "tri_state_accuracy": float((r["y_true"] == r["y_pred"]).mean()) if len(r["y_true"]) else
                     float("nan")} for e, p, r in zip(episodes, preds, errs)]
+    rows = list(zip(episodes, preds, errs))
+    per_task = {task: _summary([row for row in rows if row[0].task == task])
+                for task in sorted({e.task for e in episodes})}
+    return {**_summary(rows), "per_task": per_task, "per_episode": per_episode}
+
+
+def _summary(rows: list[tuple[Episode, EpisodeAnnotation, dict]]) -> dict:
+    """The metrics over (episode, prediction, episode_errors) rows."""
+    errs = [r for _, _, r in rows]
+    se = [p.success for e, p, _ in rows if e.labels.success]
+    fe = [not p.success for e, p, _ in rows if not e.labels.success]
+    y_true = np.concatenate([r["y_true"] for r in errs])
+    y_pred = np.concatenate([r["y_pred"] for r in errs])
     return {
-        "episodes": len(episodes),
+        "episodes": len(rows),
         "progress_mse": _mse([r["sq"] for r in errs if r["sq"] is not None]),
         "progress_mse_labels": _mse([r["sq_labels"] for r in errs if r["sq_labels"] is not None]),
         "tri_state_accuracy": float((y_true == y_pred).mean()) if len(y_true) else float("nan"),
@@ -97,5 +110,4 @@ def metrics(episodes: list[Episode], preds: list[EpisodeAnnotation], cfg: ModelC
         "success_id_FE": float(np.mean(fe)) if fe else float("nan"),
         "n_successful": len(se),
         "n_failed": len(fe),
-        "per_episode": per_episode,
     }

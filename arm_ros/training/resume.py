@@ -46,14 +46,14 @@ def check_start(out: str | Path, resume: bool) -> None:
 
 
 def fingerprint(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig) -> str:
-    """sha256 over everything that decides the run: each episode's bag, steps key, labels and weight,
+    """sha256 over everything that decides the run: each episode's bag, steps key, labels, weight and task,
     the model config and the training settings."""
     h = hashlib.sha256(json.dumps([cfg.to_dict(), dict(tc.__dict__)], sort_keys=True, default=str).encode())
     for e in [*train_eps, None, *val_eps]:  # None: where the held-out episodes begin
         if e is None:
             h.update(b"|val|")
             continue
-        h.update(json.dumps([str(e.bag), e.steps.key, e.weight, e.labels.success, e.labels.source]).encode())
+        h.update(json.dumps([str(e.bag), e.steps.key, e.weight, e.labels.success, e.labels.source, e.task]).encode())
         for values in (e.labels.labels, e.labels.completion, e.labels.progress, e.labels.confidence):
             h.update(b"-" if values is None else np.ascontiguousarray(values).tobytes())
     return h.hexdigest()

@@ -73,10 +73,11 @@ class StageHeads(nn.Module):
         self.stage_head = mlp(cfg.d_model, len(STAGE_BANDS), cfg.d_model)
         self.frac_head = mlp(cfg.d_model, 1, cfg.d_model)
 
-    def forward(self, model: ArmModel, feats: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, T, D) features and raw (B, T, 14) states -> stage logits (B, T, K), fractions (B, T)."""
-        task = model.encoder.encode_task(torch.zeros(len(feats), dtype=torch.long, device=feats.device))
-        h = model.aggregator.hidden(feats, (state - model.state_mean) / model.state_std, task)
+    def forward(self, model: ArmModel, feats: torch.Tensor, state: torch.Tensor, task: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, D) features, raw (B, T, 14) states and (B,) task indices -> stage logits (B, T, K),
+        fractions (B, T)."""
+        h = model.aggregator.hidden(feats, (state - model.state_mean) / model.state_std, model.encoder.encode_task(task))
         return self.stage_head(h), torch.sigmoid(self.frac_head(h)).squeeze(-1)
 
 
@@ -84,8 +85,8 @@ def stage_loss(heads: StageHeads):
     """The loss `run_epoch` minimises: stage cross-entropy + fraction MSE over the real windows."""
 
     def loss_of(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig) -> tuple[torch.Tensor, dict]:
-        feats, state = window_inputs(model, batch, tc)
-        logits, frac = heads(model, feats, state)
+        feats, state, task = window_inputs(model, batch, tc)
+        logits, frac = heads(model, feats, state, task)
         real = batch["weight"].reshape(-1).to(feats.device) > 0
         y_stage = unfold(batch["stage"], model.cfg.window).to(feats.device)[real]
         y_frac = unfold(batch["frac"], model.cfg.window).to(feats.device)[real]
@@ -152,15 +153,17 @@ def predict_stage(engine: StageEngine, episodes: list[Episode]) -> tuple[list[Ep
     for e in episodes:
         feats = torch.from_numpy(engine.encode(e.steps.images)).to(engine.device)
         state = torch.from_numpy(e.steps.state).to(engine.device)
+        task = torch.tensor([engine.task_of(e.task).index], device=engine.device)
         progress = np.zeros(len(e.steps), np.float32)
         for t in range(len(e.steps)):
             s = max(0, t - w + 1)
-            logits, frac = engine.heads(engine.model, feats[None, s:t + 1], state[None, s:t + 1])
+            logits, frac = engine.heads(engine.model, feats[None, s:t + 1], state[None, s:t + 1], task)
             progress[t] = (int(logits[0, -1].argmax()) + float(frac[0, -1])) / k
         cls = labels_from_progress(progress) + 1
         comp = (progress >= 1 - 0.5 / k).astype(np.float32)
         probs = np.concatenate([np.full((1, 3), np.nan, np.float32), np.eye(3, dtype=np.float32)[cls]])
         window_start = np.maximum(np.arange(len(e.steps)) - w + 1, 0)
         # completion is 0 or 1 here, so any threshold in (0, 1] calls the same episodes successful
-        preds.append(EpisodeAnnotation.of_steps(e.steps.name, e.steps, probs, comp, progress, window_start, 0.5))
+        preds.append(EpisodeAnnotation.of_steps(e.steps.name, e.steps, probs, comp, progress, window_start, 0.5,
+                                                e.task))
     return preds, sum(len(e.steps) for e in episodes) / (time.perf_counter() - t0)

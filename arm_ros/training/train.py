@@ -38,7 +38,7 @@ from arm_ros.pipeline.cache import clean_cache, encode_cached
 from arm_ros.pipeline.engine import load_engine
 from arm_ros.training import resume as resume_state
 from arm_ros.training.config import TrainConfig
-from arm_ros.training.dataset import Episode, dataset_statistics
+from arm_ros.training.dataset import Episode, dataset_statistics, index_tasks
 
 @dataclass(frozen=True)
 class Chunk:
@@ -81,9 +81,9 @@ def chunks_of(episodes: list[Episode], window: int, chunk: int, offset: int = 0)
 
 def chunk_tensors(episodes: list[Episode], chunks: list[Chunk], chunk: int, window: int,
                   per_tick: list[dict[str, np.ndarray]] | None = None) -> dict[str, torch.Tensor]:
-    """Stacked chunk inputs and targets: `steps` (images or frozen features), `state`, `interval`,
-    `completion`, `weight` (per window: the episode's weight, 0 for windows in the padding) and
-    any extra per-tick targets of `per_tick`."""
+    """Stacked chunk inputs and targets: `steps` (images or frozen features), `state`, `task` (the
+    episode's task index, one per chunk), `interval`, `completion`, `weight` (per window: the
+    episode's weight, 0 for windows in the padding) and any extra per-tick targets of `per_tick`."""
     cols: dict[str, list[np.ndarray]] = {}
     for c in chunks:
         e = episodes[c.episode]
@@ -91,7 +91,8 @@ def chunk_tensors(episodes: list[Episode], chunks: list[Chunk], chunk: int, wind
         y_int = e.interval_target[c.start + np.minimum(np.arange(chunk - 1), c.length - 2)]
         y_int[np.arange(chunk - 1) >= c.length - 1] = IGNORE
         row = {"steps": e.features[idx] if e.features is not None else e.steps.images[idx],
-               "state": e.steps.state[idx], "interval": y_int, "completion": e.labels.completion[idx],
+               "state": e.steps.state[idx], "task": np.int64(e.task_index), "interval": y_int,
+               "completion": e.labels.completion[idx],
                "weight": np.where(np.arange(chunk - window + 1) + window <= c.length, e.weight, 0.0)
                .astype(np.float32)}
         for key, values in (per_tick[c.episode] if per_tick else {}).items():
@@ -138,24 +139,25 @@ def augmented(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig, 
 
 
 def window_inputs(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Step features and states of every window in the batch, (W, window, D) and (W, window, 14);
-    uint8 steps (images) are encoded here, once per chunk step."""
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Step features, states and task indices of every window in the batch, (W, window, D),
+    (W, window, 14) and (W,); uint8 steps (images) are encoded here, once per chunk step."""
     device = next(model.aggregator.parameters()).device
     steps = batch["steps"].to(device)
     c, length = steps.shape[:2]
     if steps.dtype == torch.uint8:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.bf16):
             steps = model.encode_steps(steps.flatten(0, 1)).reshape(c, length, -1)
-    return unfold(steps.float(), model.cfg.window), unfold(batch["state"].to(device), model.cfg.window)
+    task = batch["task"].to(device).repeat_interleave(length - model.cfg.window + 1)  # unfold's order: by chunk
+    return unfold(steps.float(), model.cfg.window), unfold(batch["state"].to(device), model.cfg.window), task
 
 
 def forward_chunks(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Interval and completion logits of every window in the batch."""
-    feats, state = window_inputs(model, batch, tc)
+    """Interval and completion logits of every window in the batch, each conditioned on its episode's task."""
+    feats, state, task = window_inputs(model, batch, tc)
     with torch.autocast(feats.device.type, dtype=torch.bfloat16, enabled=tc.bf16):
-        interval, completion = model(feats, state, torch.zeros(len(feats), dtype=torch.long, device=feats.device))
+        interval, completion = model(feats, state, task)
     return interval.float(), completion.float()
 
 
@@ -250,7 +252,8 @@ def run_epoch(model: ArmModel, episodes: list[Episode], tc: TrainConfig, opt, sc
 
 def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig,
             cache_dir: str | Path | None) -> ArmModel:
-    """The model to train, with the training set's statistics; frozen features computed once."""
+    """The model to train, with the training set's tasks and statistics (each episode's task index set);
+    frozen features computed once."""
     if tc.chunk < cfg.window:
         raise ArmError(f"chunk ({tc.chunk}) must be at least the window ({cfg.window})")
     if not chunks_of(train_eps, cfg.window, tc.chunk):
@@ -260,6 +263,7 @@ def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, 
                          "checkpoint on (give other --val bags, or none)")
     torch.manual_seed(tc.seed)
     model = ArmModel(replace(cfg, **dataset_statistics(train_eps, tc.regress_fraction)))
+    index_tasks(train_eps + val_eps, model.cfg.tasks)
     if not model.encoder.trainable:
         model = frozen_features(model, train_eps + val_eps, tc, cache_dir)
     return model.to(tc.device).train()
