@@ -69,17 +69,42 @@ def class_weights(probs: np.ndarray, mode: str = "expected") -> np.ndarray:
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
-def step(raw: float, weights: np.ndarray, regress_fraction: float) -> float:
-    """One interval: add the progressive weight, lose rho x regressive weight of what is there."""
+def step(raw: float, weights: np.ndarray, regress_fraction: float, size: float = 1.0) -> float:
+    """One interval: add the progressive weight x the step's size, lose rho x regressive weight of what
+    is there."""
     w_regress, w_progress = weights
-    return max(0.0, raw * (1 - regress_fraction * w_regress) + w_progress)
+    return max(0.0, raw * (1 - regress_fraction * w_regress) + w_progress * size)
 
 
-def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected", start: float = 0.0) -> np.ndarray:
-    """Progress in steps at each of the N+1 ticks around N interval predictions."""
+def step_sizes(n: int, sizes: np.ndarray | None) -> np.ndarray:
+    """The size of each of n progressive steps: 1 each (counting seconds), or the given sizes (NaN as 1)."""
+    if sizes is None:
+        return np.ones(n)
+    sizes = np.asarray(sizes, dtype=np.float64)
+    if sizes.shape != (n,):
+        raise ValueError(f"{n} intervals but {sizes.shape} step sizes")
+    return np.where(np.isfinite(sizes), sizes, 1.0)
+
+
+def motion_sizes(states: np.ndarray, spread: np.ndarray, scale: float) -> np.ndarray:
+    """Step sizes from how far the state moved in each interval: the norm of the change of the (N, D)
+    states in units of each dimension's `spread` (the training set's std), over `scale` (the mean of
+    that norm over the training set's progressive seconds), so a typical progressive second is 1.
+    A teleoperator who hesitates moves less in a second and one who hurries more; the motion along
+    the arms' path is what a change of speed leaves alone. NaN where a tick is unknown (then 1)."""
+    states = np.asarray(states, dtype=np.float64)
+    spread = np.where(np.asarray(spread, dtype=np.float64) > 1e-6, spread, 1.0)
+    return np.linalg.norm(np.diff(states, axis=0) / spread, axis=1) / max(float(scale), 1e-9)
+
+
+def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected", start: float = 0.0,
+               sizes: np.ndarray | None = None) -> np.ndarray:
+    """Progress in steps at each of the N+1 ticks around N interval predictions (`sizes`: each
+    interval's step size, 1 when None)."""
+    weights = class_weights(probs, mode)
     raw = [start]
-    for w in class_weights(probs, mode):
-        raw.append(step(raw[-1], w, regress_fraction))
+    for w, size in zip(weights, step_sizes(len(weights), sizes)):
+        raw.append(step(raw[-1], w, regress_fraction, size))
     return np.asarray(raw)
 
 
@@ -96,9 +121,10 @@ def anchor_tick(completion: np.ndarray, threshold: float = 0.5, hold: int = HOLD
 
 def reconstruct(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float = 0.5,
                 mode: str = "expected", threshold: float = 0.5, fragment: bool = False,
-                start: float = 0.0, hold: int = HOLD_TICKS) -> np.ndarray:
-    """Progress per tick from N-1 interval predictions and N completion probabilities."""
-    raw = accumulate(probs, regress_fraction, mode, start * ref_steps if fragment else 0.0)
+                start: float = 0.0, hold: int = HOLD_TICKS, sizes: np.ndarray | None = None) -> np.ndarray:
+    """Progress per tick from N-1 interval predictions and N completion probabilities (`sizes`: the
+    N-1 step sizes, see `motion_sizes`)."""
+    raw = accumulate(probs, regress_fraction, mode, start * ref_steps if fragment else 0.0, sizes)
     t = anchor_tick(completion, threshold, hold)
     if t is None:
         return np.clip(raw / ref_steps, 0, 1).astype(np.float32)
@@ -119,20 +145,21 @@ def clean_predictions(probs: np.ndarray, completion: np.ndarray) -> tuple[np.nda
 
 def reconstruct_predictions(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float,
                             mode: str = "expected", threshold: float = 0.5, hold: int = HOLD_TICKS,
-                            fragment: bool = False, start: float = 0.0) -> np.ndarray:
+                            fragment: bool = False, start: float = 0.0, sizes: np.ndarray | None = None
+                            ) -> np.ndarray:
     """`reconstruct` over raw model outputs (N-1 interval probabilities and N completions, NaN
     where invalid): what `arm annotate` and `arm eval` both report."""
     clean, comp = clean_predictions(probs, completion)
-    return reconstruct(clean, comp, ref_steps, regress_fraction, mode, threshold, fragment, start, hold)
+    return reconstruct(clean, comp, ref_steps, regress_fraction, mode, threshold, fragment, start, hold, sizes)
 
 
 def label_progress(labels: np.ndarray, completion: np.ndarray, ref_steps: float,
-                   regress_fraction: float = 0.5) -> np.ndarray:
+                   regress_fraction: float = 0.5, sizes: np.ndarray | None = None) -> np.ndarray:
     """Progress a set of tri-state labels stands for: the labels as certain predictions (unlabelled
     intervals stagnant), anchored by the completion target, through `reconstruct`."""
     labels = np.asarray(labels)
     probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
-    return reconstruct(probs, completion, ref_steps, regress_fraction, "argmax", hold=1)
+    return reconstruct(probs, completion, ref_steps, regress_fraction, "argmax", hold=1, sizes=sizes)
 
 
 def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:
@@ -159,11 +186,12 @@ class RunningProgress:
         self.ticks = 0
         self.run_from_start = False
 
-    def update(self, probs: np.ndarray | None, completion: float) -> float:
-        """Add one interval (None for the first tick of an episode) and return the progress."""
+    def update(self, probs: np.ndarray | None, completion: float, size: float = 1.0) -> float:
+        """Add one interval (None for the first tick of an episode) of step size `size`, and return the
+        progress."""
         if probs is not None:
             weights = class_weights(np.asarray(probs)[None], self.mode)[0]
-            raw = step(self.value * self.ref_steps, weights, self.regress_fraction)
+            raw = step(self.value * self.ref_steps, weights, self.regress_fraction, size)
             self.value = float(np.clip(raw / self.ref_steps, 0, 1))
         confident = completion >= self.threshold
         if confident and self.run == 0:

@@ -11,6 +11,7 @@ from arm_ros.core.progress import (
     class_weights,
     final_state_success,
     label_progress,
+    motion_sizes,
     reconstruct,
     reconstruct_predictions,
 )
@@ -164,3 +165,31 @@ def test_running_progress_needs_a_held_completion():
     assert run.update(np.array(S), 0.9) == 0.0  # ... never anchors, however long
     assert run.update(np.array(S), 0.1) == 0.0
     assert run.update(np.array(S), 0.9) == 0.0 and run.update(np.array(S), 0.9) == 1.0
+
+
+def test_motion_sizes_make_a_time_warp_leave_the_curve_alone():
+    """The same path walked at an even pace and with a slow middle: counting seconds bends the curve
+    with the clock; motion-sized steps give the same progress at the same place on the path."""
+    path = np.linspace(0, 1, 11)[:, None] * np.ones((1, 14))  # ten equal moves along a line
+    even = path[[0, 2, 4, 6, 8, 10]]  # 2 moves a second
+    warped = path[[0, 2, 4, 5, 6, 8, 10]]  # a slow second in the middle: one move
+    spread = np.ones(14)
+    for states in (even, warped):
+        n = len(states) - 1
+        sizes = motion_sizes(states, spread, scale=np.linalg.norm(path[2] - path[0]))
+        out = reconstruct(probs(*[P] * n), np.r_[np.zeros(n), 1.0], ref_steps=5, sizes=sizes)
+        assert np.allclose(out, states[:, 0]), out  # progress = position along the path
+    seconds = reconstruct(probs(*[P] * 6), np.r_[np.zeros(6), 1.0], ref_steps=5)
+    assert not np.allclose(seconds, warped[:, 0])
+    assert np.allclose(motion_sizes(warped, spread, 1.0)[2], np.linalg.norm(path[1] - path[0]))
+
+
+def test_sizes_scale_only_progressive_steps_and_unknown_ticks_count_one():
+    raw = accumulate(probs(P, R, S), regress_fraction=0.5, mode="argmax", sizes=np.array([2.0, 9.0, 9.0]))
+    assert np.allclose(raw, [0, 2, 1, 1])  # a regression loses a fraction whatever its size
+    assert np.allclose(accumulate(probs(P, P), 0.5, "argmax", sizes=np.array([np.nan, 3.0])), [0, 1, 4])
+    running = RunningProgress(ref_steps=4, regress_fraction=0.5, mode="argmax")
+    running.update(None, 0.0)
+    assert running.update(np.array(P), 0.0, size=2.0) == 0.5
+    with pytest.raises(ValueError, match="2 intervals but"):
+        accumulate(probs(P, P), 0.5, sizes=np.ones(3))
