@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm sim record --out data/sim --episodes 25
   arm sim record --out data/eval --episodes 10 --seed-start 500 --variants drop,regrasp
   arm sim record --out bags --episodes 1 --variants regrasp --width 320 --height 240 --camera-hz 5
-  arm sim record --out data/moved --episodes 40 --rig moved --slowdown 2.7 3.3 --width 224 --height 224""")
+  arm sim record --out data/moved --episodes 40 --rig moved --slowdown 2.7 3.3 --width 224 --height 224
+  arm sim record --out data/warped --episodes 40 --rig moved --slowdown 2.7 3.3 --warp 3 --width 224 --height 224""")
     rec.add_argument("--out", required=True, type=Path, help="output folder")
     rec.add_argument("--episodes", type=int, default=25, help="number of episodes (default: 25)")
     rec.add_argument("--seed-start", type=int, default=0, help="first seed; seeds below 1000 are for the "
@@ -27,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="comma-separated variants, cycled in order (default: all five)")
     rec.add_argument("--slowdown", type=float, nargs=2, default=(1.0, 2.0), metavar=("MIN", "MAX"),
                      help="motion slowdown drawn per episode; 1 = script speed (default: 1.0 2.0)")
+    rec.add_argument("--warp", type=float, default=1.0, metavar="W",
+                     help="uneven pace: the script's rate redrawn every sim second, log-uniform in [1/W, W], "
+                          "with the episode's mean slowdown kept (1 = even; docs/sim.md) (default: 1)")
     rec.add_argument("--camera-hz", type=float, default=10.0, help="camera rate (default: 10; joints are 50 Hz)")
     rec.add_argument("--width", type=int, default=640)
     rec.add_argument("--height", type=int, default=480)
@@ -55,8 +59,10 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
     if args.seed_start + args.episodes > EVAL_SEED_START and not args.eval_seeds:
         raise ArmError(f"seeds {args.seed_start}..{args.seed_start + args.episodes - 1} reach {EVAL_SEED_START}+, "
                        "which are kept for external evaluation; pass --eval-seeds to use them")
-    specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), camera_hz=args.camera_hz,
-                 width=args.width, height=args.height, image_format=args.format, rig=args.rig,
+    if args.warp < 1:
+        raise ArmError(f"--warp must be >= 1 (1 = even pace), got {args.warp}")
+    specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), warp=args.warp,
+                 camera_hz=args.camera_hz, width=args.width, height=args.height, image_format=args.format, rig=args.rig,
                  policy_data=args.policy_data)
     rows = []
     for summary in tqdm(record_all(specs, args.out, args.workers), total=len(specs), unit="episode",

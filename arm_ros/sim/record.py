@@ -11,7 +11,7 @@ experiment, `arm_ros.sim.policy`).
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,6 +41,7 @@ class EpisodeSpec:
     image_format: str = "jpeg"  # "jpeg" (CompressedImage) or "raw" (rgb8 Image)
     jpeg_quality: int = 85
     rig: str = "default"  # camera placement, a key of arm_ros.sim.scene.RIGS
+    warp: float = 1.0  # the timeline's rate redrawn every sim second in [1/warp, warp] (arm_ros.sim.warp)
     policy_data: bool = False  # also write <episode>.policy.npz (states, cube pose, actions per control step)
 
 
@@ -127,9 +128,11 @@ def _action(timelines: dict, commands: dict, ik, qpos: np.ndarray, state: dict, 
     return action
 
 
-def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float) -> dict:
-    """The truth sidecar: a labels file (tick_ns, labels, progress, success) plus the sim's details."""
+def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float, warp) -> dict:
+    """The truth sidecar: a labels file (tick_ns, labels, progress, success) plus the sim's details, among
+    them `warp_rates`: the timeline's rate in each sim second (all 1 without a warp)."""
     tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
+    rates = warp.rates if warp is not None else (1.0,) * max(1, int(np.ceil(n_steps * dt - 1e-9)))
     ticks = progress[tick_steps]
     return {
         "format": LABELS_FORMAT,
@@ -140,7 +143,7 @@ def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float) -
         "progress": ticks.round(4).tolist(),
         "success": bool(progress[-1] >= 1.0),
         "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt,
-                "dense_progress": progress.round(4).tolist()},
+                "warp_rates": [round(r, 4) for r in rates], "dense_progress": progress.round(4).tolist()},
     }
 
 
@@ -186,52 +189,85 @@ def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK object
     """The episode's env reset to its seed's cube pose, the IK, both arms' timelines with their starting
     commands, and the number of control steps: (env, dt, ik, timelines, commands, n_steps)."""
     env, dt, ik = reset_env(spec.rig, spec.seed)
+    from arm_ros.sim.warp import draw_warp
+
     timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
                                      env.physics.data.qpos.copy())
-    return env, dt, ik, timelines, commands, int(round(max(t.end_t for t in timelines.values()) / dt))
+    duration = max(t.end_t for t in timelines.values())
+    warp = draw_warp(spec.seed, spec.warp, duration)
+    for timeline in timelines.values():
+        timeline.clock = warp
+    return env, dt, ik, timelines, commands, int(round(duration / dt))
+
+
+@dataclass
+class Simulated:
+    """What one episode's physics gave: the dense progress, the per-step truth arrays it came from,
+    the policy sidecar's rows, the number of control steps, the control period and the warp."""
+
+    progress: np.ndarray
+    truth: dict[str, np.ndarray]
+    rows: dict[str, list]
+    n_steps: int
+    dt: float
+    warp: object
+
+
+def simulate(spec: EpisodeSpec, on_step: Callable | None = None) -> Simulated:
+    """Step one episode's physics; `on_step(step, t_ns, env, qpos)` runs at each control step before its
+    action (the recorder writes the bag there; without it nothing is rendered)."""
+    from arm_ros.sim import script
+    from arm_ros.sim.truth import contact_flags, dense_progress
+
+    env, dt, ik, timelines, commands, n_steps = start_episode(spec)
+    physics = env.physics
+    truth: dict[str, list] = {"flags": [], "cube": [], "grip": []}
+    rows: dict[str, list] = {k: [] for k in POLICY_FIELDS}  # the policy sidecar: what was seen, what was done
+    for step in range(n_steps + 1):
+        qpos = physics.data.qpos.copy()
+        box = physics.named.data.qpos["red_box_joint"]
+        state = {"cube": box[:3].copy(), "cube_yaw": script.cube_yaw(box[3:7])}
+        # ground truth and the robot's own streams, at the instant before this control step
+        truth["flags"].append(contact_flags(physics))
+        truth["cube"].append(state["cube"])
+        ee = [ik.site_pose(qpos, arm) for arm in (0, 1)]
+        truth["grip"].append(ee[1][0])
+        for key, v in (("qpos", env.task.get_qpos(physics)), ("cube", box.copy()),
+                       ("ee", np.concatenate([pose_vector(*e) for e in ee]))):
+            rows[key].append(v)
+        if on_step is not None:
+            on_step(step, START_NS + round(step * dt * NS), env, qpos)
+        if step == n_steps:
+            break
+        rows["action"].append(_action(timelines, commands, ik, qpos, state, step * dt))
+        rows["command"].append(command_vector(commands))
+        env.step(rows["action"][-1])
+    arrays = {k: np.array(v) for k, v in truth.items()}
+    progress = dense_progress(arrays["flags"], arrays["cube"], arrays["grip"])
+    return Simulated(progress, arrays, rows, n_steps, dt, timelines[0].clock)
 
 
 def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     """Simulate and record one episode; return its summary (also written in the truth sidecar)."""
+    from gym_aloha.constants import DT
+
     from arm_ros.core.presets import load_preset
     from arm_ros.io.writer import BagWriter
-    from arm_ros.sim import script
-    from arm_ros.sim.truth import contact_flags, dense_progress
 
     out_dir = Path(out_dir)
     preset = load_preset("trossen_aloha")
-    env, dt, ik, timelines, commands, n_steps = start_episode(spec)
-    physics = env.physics
-    next_frame_s = 0.0  # cameras render at the first control step at or after each frame time
-    flags, cube, grip = [], [], []
-    rows: dict[str, list] = {k: [] for k in POLICY_FIELDS}  # the policy sidecar: what was seen, what was done
+    next_frame = [0.0]  # cameras render at the first control step at or after each frame time
     with BagWriter(out_dir / spec.name, "mcap") as writer:
-        for step in range(n_steps + 1):
-            t_ns = START_NS + round(step * dt * NS)
-            qpos = physics.data.qpos.copy()
-            box = physics.named.data.qpos["red_box_joint"]
-            state = {"cube": box[:3].copy(), "cube_yaw": script.cube_yaw(box[3:7])}
-            # ground truth and the robot's own streams, at the instant before this control step
-            flags.append(contact_flags(physics))
-            cube.append(state["cube"])
-            ee = [ik.site_pose(qpos, arm) for arm in (0, 1)]
-            grip.append(ee[1][0])
-            for key, v in (("qpos", env.task.get_qpos(physics)), ("cube", box.copy()),
-                           ("ee", np.concatenate([pose_vector(*e) for e in ee]))):
-                rows[key].append(v)
+        def write(step: int, t_ns: int, env, qpos: np.ndarray) -> None:
             _write_joints(writer, preset, env, qpos, t_ns)
-            if step * dt >= next_frame_s - 1e-9:
-                next_frame_s += 1 / spec.camera_hz
-                _write_frames(writer, preset, physics, spec, t_ns)
-            if step == n_steps:
-                break
-            rows["action"].append(_action(timelines, commands, ik, qpos, state, step * dt))
-            rows["command"].append(command_vector(commands))
-            env.step(rows["action"][-1])
-    progress = dense_progress(np.array(flags), np.array(cube), np.array(grip))
-    summary = _summary(spec, progress, n_steps, dt)
+            if step * DT >= next_frame[0] - 1e-9:
+                next_frame[0] += 1 / spec.camera_hz
+                _write_frames(writer, preset, env.physics, spec, t_ns)
+
+        sim = simulate(spec, write)
+    summary = _summary(spec, sim.progress, sim.n_steps, sim.dt, sim.warp)
     if spec.policy_data:
-        _write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, dt, rows, progress)
+        _write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, sim.dt, sim.rows, sim.progress)
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary

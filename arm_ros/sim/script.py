@@ -10,7 +10,8 @@ real demonstrations contain.
 
 Each segment moves an arm from where it is to a target evaluated when the segment starts (so a
 regrasp goes to where the cube actually fell), with smooth-step timing; `slowdown` stretches every
-duration (teleoperation is 2-4x slower than a script).
+duration (teleoperation is 2-4x slower than a script), and a warp (arm_ros.sim.warp) can make the
+timeline's clock run unevenly, holds included.
 """
 from __future__ import annotations
 
@@ -51,9 +52,11 @@ class _Active:
 class ArmTimeline:
     """One arm's segments, played against sim time."""
 
-    def __init__(self, segments: list[Segment], rotations: dict[str, Callable[[dict], Rotation]]) -> None:
+    def __init__(self, segments: list[Segment], rotations: dict[str, Callable[[dict], Rotation]],
+                 clock: Callable[[float], float] | None = None) -> None:
         self.segments = segments
         self.rotations = rotations
+        self.clock = clock  # sim time -> timeline time (arm_ros.sim.warp); None: the same
         self.index = -1
         self.active: _Active | None = None
         self.start_next = 0.0
@@ -64,7 +67,9 @@ class ArmTimeline:
 
     def command(self, t: float, state: dict, pos: np.ndarray, rot: Rotation, grip: float
                 ) -> tuple[np.ndarray, Rotation, float]:
-        """Target (pos, rot, grip) at time t; `pos, rot, grip` is the arm's current command."""
+        """Target (pos, rot, grip) at sim time t; `pos, rot, grip` is the arm's current command."""
+        if self.clock is not None:
+            t = self.clock(t)
         while self.index + 1 < len(self.segments) and t >= self.start_next:
             self.index += 1
             seg = self.segments[self.index]
