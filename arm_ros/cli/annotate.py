@@ -100,7 +100,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         every = np.asarray(weights["weight"])
         print(f"weights (--rule {args.rule} --horizon {args.horizon}): {len(every)} frames, mean {every.mean():.3f}, "
               f"{np.mean(every == 0):.1%} at 0, {np.mean(every == 1):.1%} at 1")
-        for task, n in Counter(a.task for a in annotations).items():
+        tasks = Counter(a.task for a in annotations)
+        for task, n in tasks.items() if len(tasks) > 1 else ():  # a mixed folder: how many of each
             print(f"task {task!r}: {n} episode{'s' if n > 1 else ''}")
         print(f"{len(annotations)} episodes, {sum(a.success for a in annotations)} predicted successful, "
               f"model {engine.model_id}, outputs in {args.out}/")

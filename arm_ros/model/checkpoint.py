@@ -42,9 +42,15 @@ def frozen_encoder_digest(model: ArmModel) -> str:
     return h.hexdigest()
 
 
+# config fields added after checkpoints were published: left out of model_id while empty (their default),
+# so an old checkpoint keeps its id
+ADDED_FIELDS = ("task_ref_progress_steps", "task_regress_fractions")
+
+
 def model_id(path: str | Path, model: ArmModel | None = None) -> str:
     """Checkpoint name plus 8 hex digits of a sha256 over everything its outputs depend on: the weights,
-    the config (less clip_path, a machine's own path, and state_order, documentation) and, given the
+    the config (less clip_path, a machine's own path, state_order, documentation, and ADDED_FIELDS at
+    their empty default) and, given the
     loaded `model`, a frozen encoder's own weights. Published with every ArmReward, so equal ids mean
     equal outputs across machines."""
     path = Path(path)
@@ -52,7 +58,8 @@ def model_id(path: str | Path, model: ArmModel | None = None) -> str:
     cfg, _ = load_config(path)
     if model is not None:
         cfg = model.cfg
-    h.update(json.dumps({k: v for k, v in cfg.to_dict().items() if k not in ("clip_path", "state_order")},
+    h.update(json.dumps({k: v for k, v in cfg.to_dict().items()
+                         if k not in ("clip_path", "state_order") and not (k in ADDED_FIELDS and not v)},
                         sort_keys=True).encode())
     if model is not None:
         h.update(frozen_encoder_digest(model).encode())

@@ -76,21 +76,27 @@ def test_a_mixed_folder_gives_each_bag_its_own_task(tmp_path, trossen, capsys):
     assert main(["annotate", str(folder), "--out", str(out), *common]) == 0
     printed = capsys.readouterr().out
     assert f"task '{TASKS[0]}': 1 episode\n" in printed and f"task '{TASKS[1]}': 1 episode\n" in printed
-    table = pq.read_table(out / "progress.parquet").to_pydict()
     engine = load_engine(tmp_path / "m")
-    for name, task in (("ins_1", TASKS[0]), ("cube_1", TASKS[1])):
+
+    def scored_as(out, name, task):
+        """The bag's progress in `out` is what the engine gives it scored as `task`."""
+        table = pq.read_table(out / "progress.parquet").to_pydict()
         s = read_steps(folder / name, trossen, (32, 24), Sampling())
         (want,) = annotate_episodes(engine, [EncodedEpisode(name, s, engine.encode(s.images), task=task)],
                                     AnnotateOptions())
         got = [p for e, p in zip(table["episode"], table["progress"]) if e == name]
-        np.testing.assert_allclose(got, want.progress, atol=1e-6)
+        return np.allclose(got, want.progress, atol=1e-6)
+
+    assert scored_as(out, "ins_1", TASKS[0]) and scored_as(out, "cube_1", TASKS[1])
+    assert not scored_as(out, "ins_1", TASKS[1])
     shutil.move(tmp_path / "cube_2", folder / "cube_2")
     assert main(["annotate", str(folder), "--out", str(tmp_path / "out2"), *common]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cube_2: no task instruction" in err and TASKS[0] in err
     assert main(["annotate", str(folder), "--out", str(tmp_path / "out3"), "--task-map", str(task_map), *common]) == 0
-    printed = capsys.readouterr().out
-    assert f"task '{TASKS[1]}': 3 episodes\n" in printed  # the map wins over ins_1's metadata
+    assert "task '" not in capsys.readouterr().out  # one task: the summary stays as before
+    assert scored_as(tmp_path / "out3", "ins_1", TASKS[1])  # the map wins over ins_1's metadata
+    assert scored_as(tmp_path / "out3", "cube_2", TASKS[1])
 
 
 def test_a_cnn_model_refuses_an_unknown_instruction_in_one_line_naming_the_known_ones(tmp_path):
