@@ -8,6 +8,7 @@ from pathlib import Path
 from arm_ros.cli.common import command
 from arm_ros.core.errors import ArmError
 from arm_ros.sim.scene import RIGS
+from arm_ros.sim.tasks import TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,8 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--seed-start", type=int, default=0, help="first seed; seeds below 1000 are for the "
                      "project's own data (default: 0)")
     rec.add_argument("--eval-seeds", action="store_true", help="allow seeds >= 1000 (kept for external evaluation)")
-    rec.add_argument("--variants", default="success,drop,regrasp,stall,miss",
-                     help="comma-separated variants, cycled in order (default: all five)")
+    rec.add_argument("--task", choices=tuple(TASKS), default="transfer",
+                     help="transfer (the cube, right to left), insertion (peg into socket, both arms) or long "
+                          "(three transfers with put-downs between, 90-240 s at slowdown 3) (default: transfer)")
+    rec.add_argument("--variants", default=None,
+                     help="comma-separated variants, cycled in order (default: all of the task's: transfer and "
+                          "insertion success,drop,regrasp,stall,miss; long success and drop/regrasp/stall/miss "
+                          "in stage 1, 2 or 3, e.g. drop2)")
     rec.add_argument("--slowdown", type=float, nargs=2, default=(1.0, 2.0), metavar=("MIN", "MAX"),
                      help="motion slowdown drawn per episode; 1 = script speed (default: 1.0 2.0)")
     rec.add_argument("--warp", type=float, default=1.0, metavar="W",
@@ -50,18 +56,19 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from arm_ros.sim.record import EVAL_SEED_START, plan, record_all
-    from arm_ros.sim.script import VARIANTS
 
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variants if v not in VARIANTS]
+    task = TASKS[args.task]
+    variants = ([v.strip() for v in args.variants.split(",") if v.strip()] if args.variants is not None
+                else list(task.variants))
+    unknown = [v for v in variants if v not in task.variants]
     if unknown or not variants:
-        raise ArmError(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+        raise ArmError(f"unknown variants {unknown} of task {task.name}; choose from {', '.join(task.variants)}")
     if args.seed_start + args.episodes > EVAL_SEED_START and not args.eval_seeds:
         raise ArmError(f"seeds {args.seed_start}..{args.seed_start + args.episodes - 1} reach {EVAL_SEED_START}+, "
                        "which are kept for external evaluation; pass --eval-seeds to use them")
     if args.warp < 1:
         raise ArmError(f"--warp must be >= 1 (1 = even pace), got {args.warp}")
-    specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), warp=args.warp,
+    specs = plan(args.episodes, args.seed_start, variants, tuple(args.slowdown), task=args.task, warp=args.warp,
                  camera_hz=args.camera_hz, width=args.width, height=args.height, image_format=args.format, rig=args.rig,
                  policy_data=args.policy_data)
     rows = []

@@ -24,10 +24,12 @@ class BagWriter:
     """A rosbag2 directory written to a temporary path and moved into place on a clean close.
 
     `standalone=True` keeps only the single .mcap file at `path` (for outputs viewed beside the
-    source bag, e.g. in Foxglove).
+    source bag, e.g. in Foxglove). `custom_data` goes into metadata.yaml's `custom_data` map, where
+    rosbag2 keeps per-bag strings (the sim writes the task instruction there).
     """
 
-    def __init__(self, path: str | Path, storage: str = "mcap", *, standalone: bool = False) -> None:
+    def __init__(self, path: str | Path, storage: str = "mcap", *, standalone: bool = False,
+                 custom_data: dict[str, str] | None = None) -> None:
         if storage not in STORAGES:
             raise ValueError(f"storage must be one of {list(STORAGES)}, got {storage!r}")
         if standalone and storage != "mcap":
@@ -40,6 +42,8 @@ class BagWriter:
         self._final_tmp = tmp
         self._writer = Writer(self._bagdir, version=9, storage_plugin=STORAGES[storage])
         self._writer.open()
+        for key, value in (custom_data or {}).items():  # metadata.yaml's custom_data (e.g. the task instruction)
+            self._writer.set_custom_data(key, value)
         self._store = typestore()
         self._connections: dict[str, object] = {}
 

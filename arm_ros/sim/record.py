@@ -41,50 +41,32 @@ class EpisodeSpec:
     image_format: str = "jpeg"  # "jpeg" (CompressedImage) or "raw" (rgb8 Image)
     jpeg_quality: int = 85
     rig: str = "default"  # camera placement, a key of arm_ros.sim.scene.RIGS
+    task: str = "transfer"  # a key of arm_ros.sim.tasks.TASKS
     warp: float = 1.0  # the timeline's rate redrawn every sim second in [1/warp, warp] (arm_ros.sim.warp)
     policy_data: bool = False  # also write <episode>.policy.npz (states, cube pose, actions per control step)
 
 
-def _make_env(rig: str = "default"):
+def _make_env(rig: str = "default", task: str = "transfer"):
     from dm_control import mujoco
     from dm_control.rl import control
     from gym_aloha.constants import DT
-    from gym_aloha.tasks.sim import TransferCubeTask
+    from gym_aloha.tasks import sim
 
     from arm_ros.sim.scene import model_path
+    from arm_ros.sim.tasks import get_task
 
-    class RecordingTask(TransferCubeTask):
+    sim_task = get_task(task)
+
+    class RecordingTask(getattr(sim, sim_task.env_task)):
         """gym-aloha's task (physics, reset and reward unchanged) minus its three renders per step."""
 
         def get_observation(self, physics):
             return {"qpos": self.get_qpos(physics)}
 
-    physics = mujoco.Physics.from_xml_path(str(model_path(rig)))
+    physics = mujoco.Physics.from_xml_path(str(model_path(rig, sim_task.xml)))
     env = control.Environment(physics, RecordingTask(), float("inf"), control_timestep=DT,
                               n_sub_steps=None, flat_observation=False)
     return env, DT
-
-
-def _timelines(variant: str, slowdown: float, rng: np.random.RandomState, ik, qpos0: np.ndarray):
-    """Both arms' scripted timelines and their starting commands (grip-site pose, gripper)."""
-    from scipy.spatial.transform import Rotation
-
-    from arm_ros.sim import script
-
-    poses = [ik.site_pose(qpos0, arm) for arm in (0, 1)]
-    side = {0: Rotation.from_matrix(poses[0][1]), 1: Rotation.from_matrix(poses[1][1])}
-    pick = side[1] * Rotation.from_euler("y", 60, degrees=True)  # right gripper tilted down to pick
-    right_segments, left_segments = script.build(variant, rng, slowdown)
-    # the left gripper turns its fingers vertical so they pinch the cube's top and bottom faces,
-    # clear of the right gripper's fingers on its sides
-    handover = side[0] * Rotation.from_euler("x", 90, degrees=True)
-    timelines = {
-        1: script.ArmTimeline(right_segments, {
-            "pick": lambda s: pick,
-            "pick_aligned": lambda s: Rotation.from_euler("z", s["cube_yaw"]) * pick}),
-        0: script.ArmTimeline(left_segments, {"side": lambda s: handover}),
-    }
-    return timelines, {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}
 
 
 def _write_joints(writer, preset, env, qpos: np.ndarray, t_ns: int) -> None:
@@ -128,21 +110,26 @@ def _action(timelines: dict, commands: dict, ik, qpos: np.ndarray, state: dict, 
     return action
 
 
-def _summary(spec: EpisodeSpec, progress: np.ndarray, n_steps: int, dt: float, warp) -> dict:
-    """The truth sidecar: a labels file (tick_ns, labels, progress, success) plus the sim's details, among
-    them `warp_rates`: the timeline's rate in each sim second (all 1 without a warp)."""
+def _summary(spec: EpisodeSpec, sim: Simulated) -> dict:
+    """The truth sidecar: a labels file (tick_ns, labels, progress, success, task) plus the sim's details,
+    among them `warp_rates` (the timeline's rate in each sim second, all 1 without a warp) and the task's
+    extra truth (the long task's `stage_starts`)."""
+    from arm_ros.sim.tasks import get_task
+
+    n_steps, dt, progress = sim.n_steps, sim.dt, sim.progress
     tick_steps = np.arange(0, n_steps + 1, int(round(1 / dt)))
-    rates = warp.rates if warp is not None else (1.0,) * max(1, int(np.ceil(n_steps * dt - 1e-9)))
     ticks = progress[tick_steps]
+    rates = sim.warp.rates if sim.warp is not None else (1.0,) * max(1, int(np.ceil(n_steps * dt - 1e-9)))
     return {
         "format": LABELS_FORMAT,
         "episode": spec.name,
         "source": "sim",
+        "task": get_task(spec.task).instruction,
         "tick_ns": [START_NS + round(s * dt * NS) for s in tick_steps],
         "labels": labels_from_progress(ticks).tolist(),
         "progress": ticks.round(4).tolist(),
         "success": bool(progress[-1] >= 1.0),
-        "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt,
+        "sim": {**asdict(spec), "control_hz": 1 / dt, "duration_s": n_steps * dt, **sim.extra,
                 "warp_rates": [round(r, 4) for r in rates], "dense_progress": progress.round(4).tolist()},
     }
 
@@ -172,27 +159,30 @@ def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str,
                             variant=np.array(spec.variant), seed=np.array(spec.seed), **arrays)
 
 
-def reset_env(rig: str, seed: int):  # noqa: ANN201 - dm_control and IK objects
-    """gym-aloha's env on `rig`, reset to seed's cube pose, and the IK on its model: (env, dt, ik)."""
+def reset_env(rig: str, seed: int, task: str = "transfer"):  # noqa: ANN201 - dm_control and IK objects
+    """gym-aloha's env of `task` on `rig`, reset to seed's object poses, and the IK on its model: (env, dt, ik)."""
     from gym_aloha.tasks.sim import BOX_POSE
-    from gym_aloha.utils import sample_box_pose
+    from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
     from arm_ros.sim.ik import ArmIK
+    from arm_ros.sim.tasks import get_task
 
-    env, dt = _make_env(rig)
-    BOX_POSE[0] = sample_box_pose(seed)
+    env, dt = _make_env(rig, task)
+    BOX_POSE[0] = (np.concatenate(sample_insertion_pose(seed)) if get_task(task).env_task == "InsertionTask"
+                   else sample_box_pose(seed))
     env.reset()
     return env, dt, ArmIK(env.physics.model.ptr)
 
 
 def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK objects
-    """The episode's env reset to its seed's cube pose, the IK, both arms' timelines with their starting
+    """The episode's env reset to its seed's object poses, the IK, both arms' timelines with their starting
     commands, and the number of control steps: (env, dt, ik, timelines, commands, n_steps)."""
-    env, dt, ik = reset_env(spec.rig, spec.seed)
+    from arm_ros.sim.tasks import get_task
     from arm_ros.sim.warp import draw_warp
 
-    timelines, commands = _timelines(spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik,
-                                     env.physics.data.qpos.copy())
+    env, dt, ik = reset_env(spec.rig, spec.seed, spec.task)
+    timelines, commands = get_task(spec.task).driver.timelines(
+        spec.variant, spec.slowdown, np.random.RandomState(spec.seed), ik, env.physics.data.qpos.copy())
     duration = max(t.end_t for t in timelines.values())
     warp = draw_warp(spec.seed, spec.warp, duration)
     for timeline in timelines.values():
@@ -202,11 +192,13 @@ def start_episode(spec: EpisodeSpec):  # noqa: ANN201 - dm_control and IK object
 
 @dataclass
 class Simulated:
-    """What one episode's physics gave: the dense progress, the per-step truth arrays it came from,
-    the policy sidecar's rows, the number of control steps, the control period and the warp."""
+    """What one episode's physics gave: the dense progress, the per-step truth arrays it came from and
+    the task's extra truth (the long task's stage starts), the policy sidecar's rows, the number of
+    control steps, the control period and the warp."""
 
     progress: np.ndarray
     truth: dict[str, np.ndarray]
+    extra: dict
     rows: dict[str, list]
     n_steps: int
     dt: float
@@ -216,23 +208,22 @@ class Simulated:
 def simulate(spec: EpisodeSpec, on_step: Callable | None = None) -> Simulated:
     """Step one episode's physics; `on_step(step, t_ns, env, qpos)` runs at each control step before its
     action (the recorder writes the bag there; without it nothing is rendered)."""
-    from arm_ros.sim import script
-    from arm_ros.sim.truth import contact_flags, dense_progress
+    from arm_ros.sim.tasks import get_task
 
+    task = get_task(spec.task).driver
     env, dt, ik, timelines, commands, n_steps = start_episode(spec)
     physics = env.physics
-    truth: dict[str, list] = {"flags": [], "cube": [], "grip": []}
+    truth: dict[str, list] = {}
     rows: dict[str, list] = {k: [] for k in POLICY_FIELDS}  # the policy sidecar: what was seen, what was done
     for step in range(n_steps + 1):
         qpos = physics.data.qpos.copy()
-        box = physics.named.data.qpos["red_box_joint"]
-        state = {"cube": box[:3].copy(), "cube_yaw": script.cube_yaw(box[3:7])}
+        state = task.state(physics)
         # ground truth and the robot's own streams, at the instant before this control step
-        truth["flags"].append(contact_flags(physics))
-        truth["cube"].append(state["cube"])
         ee = [ik.site_pose(qpos, arm) for arm in (0, 1)]
-        truth["grip"].append(ee[1][0])
-        for key, v in (("qpos", env.task.get_qpos(physics)), ("cube", box.copy()),
+        for key, v in task.observe(physics, state, ee).items():
+            truth.setdefault(key, []).append(v)
+        obj = physics.named.data.qpos[task.OBJECT_JOINT].copy()
+        for key, v in (("qpos", env.task.get_qpos(physics)), ("cube", obj),
                        ("ee", np.concatenate([pose_vector(*e) for e in ee]))):
             rows[key].append(v)
         if on_step is not None:
@@ -243,8 +234,8 @@ def simulate(spec: EpisodeSpec, on_step: Callable | None = None) -> Simulated:
         rows["command"].append(command_vector(commands))
         env.step(rows["action"][-1])
     arrays = {k: np.array(v) for k, v in truth.items()}
-    progress = dense_progress(arrays["flags"], arrays["cube"], arrays["grip"])
-    return Simulated(progress, arrays, rows, n_steps, dt, timelines[0].clock)
+    progress, extra = task.progress(arrays)
+    return Simulated(progress, arrays, extra, rows, n_steps, dt, timelines[0].clock)
 
 
 def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
@@ -253,11 +244,13 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
 
     from arm_ros.core.presets import load_preset
     from arm_ros.io.writer import BagWriter
+    from arm_ros.sim.tasks import get_task
 
     out_dir = Path(out_dir)
     preset = load_preset("trossen_aloha")
     next_frame = [0.0]  # cameras render at the first control step at or after each frame time
-    with BagWriter(out_dir / spec.name, "mcap") as writer:
+    custom = {"task": get_task(spec.task).instruction}
+    with BagWriter(out_dir / spec.name, "mcap", custom_data=custom) as writer:
         def write(step: int, t_ns: int, env, qpos: np.ndarray) -> None:
             _write_joints(writer, preset, env, qpos, t_ns)
             if step * DT >= next_frame[0] - 1e-9:
@@ -265,7 +258,7 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
                 _write_frames(writer, preset, env.physics, spec, t_ns)
 
         sim = simulate(spec, write)
-    summary = _summary(spec, sim.progress, sim.n_steps, sim.dt, sim.warp)
+    summary = _summary(spec, sim)
     if spec.policy_data:
         _write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, sim.dt, sim.rows, sim.progress)
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
@@ -274,15 +267,17 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
 
 
 def plan(n_episodes: int, seed_start: int, variants: list[str], slowdown: tuple[float, float],
-         **kwargs) -> list[EpisodeSpec]:
+         task: str = "transfer", **kwargs) -> list[EpisodeSpec]:
     """Episode specs: variants cycle in order, slowdown drawn per seed from the given range."""
+    from arm_ros.sim.tasks import get_task
+
     specs = []
     for i in range(n_episodes):
         seed = seed_start + i
         rng = np.random.RandomState(seed + 7919)
-        specs.append(EpisodeSpec(name=f"episode_{seed:04d}_{variants[i % len(variants)]}", seed=seed,
-                                 variant=variants[i % len(variants)],
-                                 slowdown=round(float(rng.uniform(*slowdown)), 3), **kwargs))
+        variant = variants[i % len(variants)]
+        specs.append(EpisodeSpec(name=get_task(task).bag_name(seed, variant), seed=seed, variant=variant,
+                                 slowdown=round(float(rng.uniform(*slowdown)), 3), task=task, **kwargs))
     return specs
 
 

@@ -1,4 +1,4 @@
-"""gym-aloha's transfer-cube model with the three ALOHA cameras added and shadows off.
+"""gym-aloha's models (transfer cube, insertion) with the three ALOHA cameras added and shadows off.
 
 gym-aloha's own `left_wrist`/`right_wrist` cameras track a point in front of the gripper from far
 behind; real ALOHA wrist cameras sit on the gripper, looking along it at the fingers. We add
@@ -54,9 +54,14 @@ def _patch(text: str, old: str, new: str, path: Path) -> str:
     return text.replace(old, new, 1)
 
 
+def model_path(rig: str = "default", xml: str = "bimanual_viperx_transfer_cube.xml") -> Path:
+    """Path of gym-aloha's model `xml` (transfer cube, insertion) patched with a rig's cameras: the assets,
+    which every task's model includes, are patched once per process and rig in a temporary directory."""
+    return _patched_assets(rig) / xml
+
+
 @cache
-def model_path(rig: str = "default") -> Path:
-    """Path of the patched transfer-cube XML for a rig (built once per process and rig in a temporary directory)."""
+def _patched_assets(rig: str) -> Path:
     from gym_aloha.constants import ASSETS_DIR
 
     if rig not in RIGS:
@@ -77,4 +82,4 @@ def model_path(rig: str = "default") -> Path:
         tag = f'<body name="vx300s_{side}/gripper_link" pos="0.069744 0 0">'
         wrist = _WRIST.format(side=side, pos=cams.wrist_pos, fovy=cams.wrist_fovy, xyaxes=cams.wrist_xyaxes)
         arm.write_text(_patch(arm.read_text(), tag, tag + "\n" + wrist, arm))
-    return out / "bimanual_viperx_transfer_cube.xml"
+    return out
