@@ -48,6 +48,10 @@ class _Active:
     to_rot: Rotation
     to_grip: float
 
+    def __post_init__(self) -> None:
+        # built once per segment, not per control step: building one costs as much as the IK
+        self.slerp = Slerp([0, 1], Rotation.concatenate([self.from_rot, self.to_rot]))
+
 
 class ArmTimeline:
     """One arm's segments, played against sim time."""
@@ -85,8 +89,7 @@ class ArmTimeline:
             return pos, rot, grip
         u = 1.0 if a.end_t <= a.start_t else float(np.clip((t - a.start_t) / (a.end_t - a.start_t), 0, 1))
         u = u * u * (3 - 2 * u)  # smooth step: no jerks at the waypoints
-        slerp = Slerp([0, 1], Rotation.concatenate([a.from_rot, a.to_rot]))
-        return a.from_pos + u * (a.to_pos - a.from_pos), slerp(u), a.from_grip + u * (a.to_grip - a.from_grip)
+        return a.from_pos + u * (a.to_pos - a.from_pos), a.slerp(u), a.from_grip + u * (a.to_grip - a.from_grip)
 
 
 def cube_yaw(quat_wxyz: np.ndarray) -> float:

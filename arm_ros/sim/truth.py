@@ -23,14 +23,24 @@ FINGERS = {
 
 def contact_flags(physics) -> tuple[bool, bool, bool]:
     """(left gripper touches cube, right gripper touches cube, cube touches table)."""
-    pairs = set()
-    for c in physics.data.contact[: physics.data.ncon]:
-        a, b = physics.model.id2name(c.geom1, "geom"), physics.model.id2name(c.geom2, "geom")
-        pairs.add((a, b))
-        pairs.add((b, a))
-    left = any((CUBE_GEOM, f) in pairs for f in FINGERS["left"])
-    right = any((CUBE_GEOM, f) in pairs for f in FINGERS["right"])
-    return left, right, (CUBE_GEOM, "table") in pairs
+    ids = _geom_ids(physics)
+    n = physics.data.ncon
+    g1, g2 = physics.data.contact.geom1[:n], physics.data.contact.geom2[:n]
+    other = np.r_[g2[g1 == ids["cube"]], g1[g2 == ids["cube"]]]  # what touches the cube
+    return (bool(np.isin(other, ids["left"]).any()), bool(np.isin(other, ids["right"]).any()),
+            bool((other == ids["table"]).any()))
+
+
+def _geom_ids(physics) -> dict:
+    """Geom ids of the cube, each gripper's fingers and the table, looked up once per model (the
+    contacts are compared by id: by name it cost as much as a physics step)."""
+    cached = getattr(physics, "_arm_geom_ids", None)
+    if cached is None:
+        gid = lambda name: physics.model.name2id(name, "geom")  # noqa: E731
+        cached = {"cube": gid(CUBE_GEOM), "table": gid("table"),
+                  **{side: [gid(f) for f in fingers] for side, fingers in FINGERS.items()}}
+        physics._arm_geom_ids = cached
+    return cached
 
 
 def smooth_contacts(flags: np.ndarray) -> np.ndarray:
