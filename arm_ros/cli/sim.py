@@ -1,4 +1,5 @@
-"""`arm sim record`: scripted ALOHA transfer-cube episodes as rosbag2 MCAP with ground truth beside them."""
+"""`arm sim record`: scripted ALOHA episodes (transfer cube, the long-horizon task) as rosbag2 MCAP with
+ground truth beside them (docs/sim.md)."""
 from __future__ import annotations
 
 import argparse
@@ -14,23 +15,24 @@ from arm_ros.sim.tasks import TASKS
 def register(sub: argparse._SubParsersAction) -> None:
     sim = sub.add_parser("sim", help="ALOHA MuJoCo sim: record scripted episodes with ground truth")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True, metavar="SIM_COMMAND")
-    rec = command(sim_sub, "record", "record transfer-cube episodes as rosbag2 MCAP + truth sidecars", """\
+    rec = command(sim_sub, "record", "record scripted episodes (transfer, long) as rosbag2 MCAP + truth sidecars", """\
   arm sim record --out data/sim --episodes 25
   arm sim record --out data/eval --episodes 10 --seed-start 500 --variants drop,regrasp
   arm sim record --out bags --episodes 1 --variants regrasp --width 320 --height 240 --camera-hz 5
   arm sim record --out data/moved --episodes 40 --rig moved --slowdown 2.7 3.3 --width 224 --height 224
-  arm sim record --out data/warped --episodes 40 --rig moved --slowdown 2.7 3.3 --warp 3 --width 224 --height 224""")
+  arm sim record --out data/warped --episodes 40 --rig moved --slowdown 2.7 3.3 --warp 3 --width 224 --height 224
+  arm sim record --out data/long --task long --episodes 13 --slowdown 2.7 3.3 --warp 3 --width 224 --height 224""")
     rec.add_argument("--out", required=True, type=Path, help="output folder")
     rec.add_argument("--episodes", type=int, default=25, help="number of episodes (default: 25)")
     rec.add_argument("--seed-start", type=int, default=0, help="first seed; seeds below 1000 are for the "
                      "project's own data (default: 0)")
     rec.add_argument("--eval-seeds", action="store_true", help="allow seeds >= 1000 (kept for external evaluation)")
     rec.add_argument("--task", choices=tuple(TASKS), default="transfer",
-                     help="transfer (the cube, right to left), insertion (peg into socket, both arms) or long "
-                          "(three transfers with put-downs between, 90-240 s at slowdown 3) (default: transfer)")
+                     help="transfer (the cube, right to left) or long (three transfers with set-downs between, "
+                          "about 125-150 s at slowdown 3) (default: transfer)")
     rec.add_argument("--variants", default=None,
-                     help="comma-separated variants, cycled in order (default: all of the task's: transfer and "
-                          "insertion success,drop,regrasp,stall,miss; long success and drop/regrasp/stall/miss "
+                     help="comma-separated variants, cycled in order (default: all of the task's: transfer "
+                          "success,drop,regrasp,stall,miss; long success and drop/regrasp/stall/miss "
                           "in stage 1, 2 or 3, e.g. drop2)")
     rec.add_argument("--slowdown", type=float, nargs=2, default=(1.0, 2.0), metavar=("MIN", "MAX"),
                      help="motion slowdown drawn per episode; 1 = script speed (default: 1.0 2.0)")

@@ -1,9 +1,9 @@
-"""`arm sim record`: scripted ALOHA transfer-cube episodes to rosbag2 MCAP plus ground truth.
+"""`arm sim record`: scripted ALOHA episodes (arm_ros.sim.tasks) to rosbag2 MCAP plus ground truth.
 
 Each episode is a rosbag2 directory with real Trossen ALOHA topic names (`trossen_aloha` preset):
 three cameras (raw rgb8 Image or JPEG CompressedImage at `camera_hz`) and the two follower arms'
-JointState at 50 Hz; beside it `<episode>.truth.json`, a labels file (`arm_ros.labels`) with the
-sim's dense progress added, and with `policy_data` `<episode>.policy.npz`: per control step the
+JointState at 50 Hz, the task's instruction in metadata.yaml's custom_data; beside it
+`<episode>.truth.json`, a labels file (`arm_ros.labels`) with the sim's dense progress added, and with `policy_data` `<episode>.policy.npz`: per control step the
 observed joint state, grip-site poses and cube pose, and the scripted command (grip-site targets and
 grippers) with the joint action it became, for training policies on the demos (the AW-BC
 experiment, `arm_ros.sim.policy`).
