@@ -5,6 +5,7 @@ imported from this checkout by sys.path, as a LeRobot user would use it.
     lerobot_side.py make-dataset ROOT --fps F --lengths N,N,...   a dataset made by LeRobot's own writer
     lerobot_side.py compare ROOT --weights W --progress P --chunk-size H   LeRobot's RA-BC vs FrameWeights
     lerobot_side.py sample ROOT --weights W --episodes K,K,...   weighted_sampler over LeRobot's dataset class
+    lerobot_side.py cli FLAG...   lerobot-train's own config parser on these flags
 
 Each prints one JSON object (the test's evidence) as its last line of output.
 """
@@ -103,6 +104,30 @@ def sample(args: argparse.Namespace) -> dict:
             "first_positions": positions[:50], "counts": counts.tolist()}
 
 
+def cli(args: argparse.Namespace) -> dict:
+    """What lerobot-train's parser (draccus over TrainPipelineConfig) makes of these flags: the weighting
+    settings, or the refusal."""
+    import contextlib
+    import io
+
+    import draccus
+    import lerobot.policies  # noqa: F401 - registers --policy.type choices
+    from lerobot.configs.train import TrainPipelineConfig
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            cfg = draccus.parse(TrainPipelineConfig, args=args.flags)
+    except SystemExit:
+        return {"lerobot": lerobot.__version__, "refused": err.getvalue().strip().splitlines()[-1]}
+    weighting = getattr(cfg, "sample_weighting", None)
+    fields = ("type", "progress_path", "head_mode", "kappa", "epsilon")
+    return {"lerobot": lerobot.__version__, "refused": None,
+            "sample_weighting": None if weighting is None else {k: getattr(weighting, k) for k in fields},
+            "rabc": {k: getattr(cfg, k) for k in ("use_rabc", "rabc_progress_path", "rabc_kappa", "rabc_epsilon",
+                                                   "rabc_head_mode") if hasattr(cfg, k)}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command", required=True)
@@ -122,8 +147,11 @@ def main() -> None:
     smp.add_argument("--weights", type=Path, required=True)
     smp.add_argument("--episodes", type=lambda s: [int(n) for n in s.split(",")], required=True)
     smp.add_argument("--draws", type=int, default=20000)
-    args = parser.parse_args()
-    result = {"make-dataset": make_dataset, "compare": compare, "sample": sample}[args.command](args)
+    sub.add_parser("cli")  # every argument after `cli` is a lerobot-train flag
+    args, args.flags = parser.parse_known_args()
+    if args.flags and args.command != "cli":
+        parser.error(f"unrecognized arguments: {' '.join(args.flags)}")
+    result = {"make-dataset": make_dataset, "compare": compare, "sample": sample, "cli": cli}[args.command](args)
     print(json.dumps(result))
 
 

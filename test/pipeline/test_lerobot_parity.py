@@ -47,7 +47,8 @@ def side(version: str, *args) -> dict:
 
 def annotate(out: Path, cache: Path, bags: Path, *extra) -> int:
     return main(["annotate", str(bags), "--preset", "trossen_aloha", "--out", str(out), "--no-plots", "--no-mcap",
-                 "--cache", str(cache), "--rule", "rabc", "--horizon", str(HORIZON), "--fps", str(FPS), *extra])
+                 "--cache", str(cache), "--rule", "rabc", "--horizon", str(HORIZON), "--fps", str(FPS),
+                 *map(str, extra)])
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +141,32 @@ def test_weighted_sampler_over_lerobots_dataset_draws_by_weight(dataset, annotat
     share = weight[n[0]:n[0] + n[1]].sum() / weight[n[0]:].sum()  # episode 1's expected share
     sigma = np.sqrt(draws * share * (1 - share))
     assert abs(counts[n[0]:n[0] + n[1]].sum() - draws * share) < 5 * sigma
+
+
+def train_flags(progress: Path) -> dict[str, list[str]]:
+    """The RA-BC flags docs/annotating.md gives for each LeRobot line."""
+    return {"0.4": ["--use_rabc=true", f"--rabc_progress_path={progress}", "--rabc_kappa=0.01",
+                    "--rabc_head_mode=sparse"],
+            "0.6": ["--sample_weighting.type=rabc", f"--sample_weighting.progress_path={progress}",
+                    "--sample_weighting.kappa=0.01", "--sample_weighting.head_mode=sparse"]}
+
+
+def test_the_documented_train_flags_are_the_ones_lerobot_train_parses(dataset, annotated):
+    """Each line's flags, as docs/annotating.md writes them, parse with that version's lerobot-train
+    config parser to RA-BC on our sarm_progress.parquet; the other line's are refused."""
+    version, root = dataset
+    progress = annotated / "sarm_progress.parquet"
+    flags = train_flags(progress)
+    docs = (REPO / "docs" / "annotating.md").read_text()
+    assert all(f.split("=")[0] in docs for line in flags.values() for f in line)
+    base = ["--dataset.repo_id=arm_ros/parity", f"--dataset.root={root}", "--policy.type=act"]
+    mine, other = ("0.4", "0.6") if version.startswith("0.4") else ("0.6", "0.4")
+    parsed = side(version, "cli", *base, *flags[mine])
+    assert parsed["refused"] is None
+    if mine == "0.4":
+        assert parsed["rabc"] == {"use_rabc": True, "rabc_progress_path": str(progress), "rabc_kappa": 0.01,
+                                  "rabc_epsilon": 1e-6, "rabc_head_mode": "sparse"}
+    else:
+        assert parsed["sample_weighting"] == {"type": "rabc", "progress_path": str(progress), "head_mode": "sparse",
+                                              "kappa": 0.01, "epsilon": 1e-6}
+    assert "unrecognized arguments" in side(version, "cli", *base, *flags[other])["refused"]
