@@ -1,6 +1,8 @@
 """`--rule rabc` is LeRobot's RA-BC exactly: checked against LeRobot's published formula (RABCWeights in
-lerobot/utils/rabc.py, 0.4 releases), recomputed here frame by frame from a sarm_progress-style table, on
-hand-made curves and on the sample bags' own sarm_progress.parquet."""
+lerobot/utils/rabc.py, 0.4.3-0.5.x; lerobot/rewards/sarm/rabc.py from 0.6), recomputed here frame by frame
+from a sarm_progress-style table, on hand-made curves and on the sample bags' own sarm_progress.parquet.
+test_lerobot_parity.py runs LeRobot's own installed code instead; this recomputation stays because it runs
+without the LeRobot environments (CI), on curves (falling, NaN progress) the sample bags do not have."""
 from __future__ import annotations
 
 import shutil
