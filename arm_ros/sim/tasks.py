@@ -37,6 +37,8 @@ TASKS = {t.name: t for t in (
     SimTask("long", "pass the cube to the left gripper three times, putting it down between passes",
             LONG_VARIANTS, "bimanual_viperx_transfer_cube.xml", "TransferCubeTask",
             "arm_ros.sim.long_horizon"),
+    SimTask("insertion", "insert the peg into the socket", VARIANTS, "bimanual_viperx_insertion.xml",
+            "InsertionTask", "arm_ros.sim.insertion"),
 )}
 
 

@@ -1,0 +1,231 @@
+"""The insertion task (gym-aloha's InsertionTask): the left arm picks the socket, the right arm the peg,
+both lift, they meet in the middle and the peg goes into the socket until it touches the pin inside.
+
+Variants, as for the transfer (arm_ros.sim.script):
+- success: both picks, the meeting, the insertion.
+- drop: the right gripper opens while carrying the peg to the meeting; it falls and stays (fails).
+- regrasp: as drop, then the right arm picks the peg up again where it landed and inserts it.
+- stall: the operator hesitates holding both objects in the air, then finishes.
+- miss: the right gripper closes beside the peg (past its end), lifts nothing; the left arm brings
+  the socket to the meeting and waits (fails).
+
+The insertion is closed loop, as a teleoperator's is: the right arm first stops with the peg's tip a
+few centimetres in front of the socket's mouth, then corrects its command by the error it sees (the
+held peg sags and tilts in the gripper), then slides the peg in slowly along the socket's axis.
+
+Progress from the sim state: each arm's share (reach, grasp, lift its object 10 cm) fills 0.5; with
+both objects in the air, bringing the peg's tip to the socket's mouth fills 0.25; the peg's tip
+going into the socket (2 cm from the mouth to the pin) the last 0.25, and 1 once the peg touches the
+pin with both objects off the table: gym-aloha's reward 4.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.spatial.transform import Rotation
+
+from arm_ros.sim import script
+from arm_ros.sim.script import CLOSED, OPEN, Segment
+from arm_ros.sim.tasks import VARIANTS
+from arm_ros.sim.truth import FINGERS, SMOOTH_STEPS
+
+OBJECT_JOINT = "red_peg_joint"  # the policy sidecar's object pose: the peg
+SOCKET_JOINT = "blue_socket_joint"
+PEG_HALF = 0.06  # half the peg's length (x): its tip is this far from its centre
+MOUTH = 0.06  # the socket's open ends, from its centre along its axis (x)
+PIN_DEPTH = 0.02  # from the mouth to the pin's end: how deep the tip goes before it touches the pin
+LATERAL_CLEARANCE = 0.008  # the peg (2 cm square) inside the socket's bore (3.6 cm square)
+MEET = np.array([0.0, 0.5, 0.22])  # where the socket's mouth waits for the peg
+SOCKET_AT = MEET - [MOUTH, 0, 0]  # the socket's centre there
+PEG_GRASP = (0.0, 0.0, 0.03)
+SOCKET_GRASP = (0.0, 0.0, 0.01)
+MISS_OFFSET = (0.10, 0.12)  # the miss variant's grip site past the peg's end, metres from its centre along x
+PEG_TILT, SOCKET_TILT = 75.0, 60.0
+LIFT = 0.10  # a lift this high fills an arm's lift share
+
+
+def state(physics) -> dict:
+    """What the script's targets read: both objects' centres, the peg's yaw (folded: it looks the same
+    turned by 180 degrees), its tip (the end that goes in) and the socket's axis."""
+    d = physics.named.data
+    peg, socket = d.qpos[OBJECT_JOINT], d.qpos[SOCKET_JOINT]
+    peg_rot, socket_rot = (Rotation.from_quat(np.r_[q[4:7], q[3]]) for q in (peg, socket))
+    peg_axis = peg_rot.apply([1.0, 0, 0])
+    yaw = float(np.arctan2(peg_axis[1], peg_axis[0]))
+    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+    tip = peg[:3] - PEG_HALF * peg_axis * np.sign(peg_axis[0] if abs(peg_axis[0]) > 1e-6 else 1.0)
+    return {"peg": peg[:3].copy(), "socket": socket[:3].copy(), "peg_yaw": yaw, "tip": tip,
+            "socket_axis": socket_rot.apply([1.0, 0, 0])}
+
+
+class _Timeline(script.ArmTimeline):
+    """An arm's timeline whose targets also read the arm's current command (`state["command"]`), so that
+    a correction can move the command by the error seen."""
+
+    def command(self, t: float, state: dict, pos: np.ndarray, rot: Rotation, grip: float
+                ) -> tuple[np.ndarray, Rotation, float]:
+        return super().command(t, {**state, "command": pos}, pos, rot, grip)
+
+
+def _on(obj: str, offset: tuple[float, float, float], orientation: str, grip: float, yawed: bool = False):
+    """A target relative to an object's centre; with `yawed`, the offset turns with the peg's yaw."""
+    def target(s: dict):
+        off = Rotation.from_euler("z", s["peg_yaw"]).apply(offset) if yawed else np.asarray(offset)
+        return s[obj] + off, orientation, grip
+    return target
+
+
+def _at(point, orientation: str, grip: float):
+    return lambda s: (np.asarray(point, float), orientation, grip)
+
+
+def _tip_to(gap: float, grip: float = CLOSED):
+    """The right arm's command moved by the error between the peg's tip and the point `gap` in front of
+    the socket's mouth along its axis (negative: inside)."""
+    def target(s: dict):
+        axis = s["socket_axis"] * np.sign(s["socket_axis"][0])
+        goal = s["socket"] + (MOUTH + gap) * axis
+        return s["command"] + (goal - s["tip"]), "pick", grip
+    return target
+
+
+def _pick(obj: str, grasp: tuple[float, float, float], k: float, yawed: bool = False) -> list[Segment]:
+    dx, dy, dz = grasp
+    orientation = "pick_aligned" if yawed else "pick"
+    return [Segment(1.5 * k, _on(obj, (dx, dy, dz + 0.10), orientation, OPEN, yawed)),
+            Segment(1.0 * k, _on(obj, (dx, dy, dz), orientation, OPEN, yawed)),
+            Segment(0.6 * k, _on(obj, (dx, dy, dz), orientation, CLOSED, yawed)),
+            Segment(1.0 * k, _on(obj, (dx, dy, dz + 0.12), orientation, CLOSED, yawed))]
+
+
+def _duration(segments: list[Segment]) -> float:
+    return sum(s.duration for s in segments)
+
+
+def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[list[Segment], list[Segment]]:
+    """Right-arm (peg) and left-arm (socket) segments for one episode of `variant`."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
+    k = slowdown
+    left = _pick("socket", SOCKET_GRASP, k) + [Segment(1.5 * k, _at(SOCKET_AT + SOCKET_GRASP, "pick", CLOSED))]
+    approach = MEET + [PEG_HALF + 0.10, 0, 0.0]  # the peg's centre 10 cm before its tip reaches the mouth
+    if variant == "miss":
+        off = rng.uniform(*MISS_OFFSET)
+        side = rng.uniform(-0.01, 0.01)
+        right = [Segment(1.5 * k, _on("peg", (off, side, 0.10), "pick", OPEN)),
+                 Segment(1.0 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", OPEN)),
+                 Segment(0.6 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", CLOSED)),
+                 Segment(1.0 * k, _on("peg", (off, side, 0.12), "pick", CLOSED)),
+                 Segment(1.5 * k, _at(approach, "pick", CLOSED)),
+                 Segment(3.0 * k, None)]
+        return right, left + [Segment(max(0.0, _duration(right) - _duration(left)), None)]
+    right = _pick("peg", PEG_GRASP, k)
+    if variant in ("drop", "regrasp"):
+        drop_at = MEET + [rng.uniform(0.12, 0.16), rng.uniform(-0.04, 0.04), rng.uniform(-0.08, -0.04)]
+        right += [Segment(1.0 * k, _at(drop_at, "pick", CLOSED)),
+                  Segment(0.4 * k, _at(drop_at, "pick", OPEN)),
+                  Segment(1.5 * k, None)]
+        if variant == "drop":
+            right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
+            return right, left + [Segment(max(0.0, _duration(right) - _duration(left)), None)]
+        right += _pick("peg", PEG_GRASP, k, yawed=True)  # from where it landed
+    if variant == "stall":
+        right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
+    right += [Segment(1.5 * k, _at(approach, "pick", CLOSED))]
+    right += [Segment(max(0.0, _duration(left) - _duration(right)), None),  # until the socket is there
+              Segment(1.0 * k, _tip_to(0.03)),
+              Segment(0.4 * k, None),
+              Segment(0.6 * k, _tip_to(0.02)),
+              Segment(0.3 * k, None),
+              Segment(2.0 * k, _tip_to(-PIN_DEPTH - 0.005)),
+              Segment(1.0 * k, None)]
+    left += [Segment(_duration(right) - _duration(left), None)]
+    return right, left
+
+
+def orientations(ik, qpos0: np.ndarray) -> dict:
+    """Both grippers tilted 60 degrees down from their starting poses, fingers closing along y; the
+    right one also turned with a fallen peg's yaw for a regrasp."""
+    poses = [ik.site_pose(qpos0, arm) for arm in (0, 1)]
+    side = {arm: Rotation.from_matrix(poses[arm][1]) for arm in (0, 1)}
+    right_down = side[1] * Rotation.from_euler("y", PEG_TILT, degrees=True)
+    left_down = side[0] * Rotation.from_euler("y", SOCKET_TILT, degrees=True)
+    right = {"pick": lambda s: right_down,
+             "pick_aligned": lambda s: Rotation.from_euler("z", s["peg_yaw"]) * right_down}
+    return {"right": right, "left": {"pick": lambda s: left_down},
+            "start": {arm: (poses[arm][0], side[arm], 0.5) for arm in (0, 1)}}
+
+
+def timelines(variant: str, slowdown: float, rng: np.random.RandomState, ik, qpos0: np.ndarray):
+    """Both arms' scripted timelines and their starting commands (grip-site pose, gripper)."""
+    rot = orientations(ik, qpos0)
+    right_segments, left_segments = build(variant, rng, slowdown)
+    return {1: _Timeline(right_segments, rot["right"]), 0: _Timeline(left_segments, rot["left"])}, rot["start"]
+
+
+def _geom_ids(physics) -> dict:
+    """Geom ids of the objects, each gripper's fingers and the table, looked up once per model."""
+    cached = getattr(physics, "_arm_insertion_ids", None)
+    if cached is None:
+        gid = lambda name: physics.model.name2id(name, "geom")  # noqa: E731
+        cached = {"peg": gid("red_peg"), "socket": [gid(f"socket-{i}") for i in range(1, 5)], "pin": gid("pin"),
+                  "table": gid("table"), **{side: [gid(f) for f in fingers] for side, fingers in FINGERS.items()}}
+        physics._arm_insertion_ids = cached
+    return cached
+
+
+def contact_flags(physics) -> tuple[bool, ...]:
+    """(left gripper touches socket, right gripper touches peg, socket touches table, peg touches table,
+    peg touches pin), as gym-aloha's reward reads contacts (the socket is its four walls, the pin apart)."""
+    ids = _geom_ids(physics)
+    n = physics.data.ncon
+    g1, g2 = physics.data.contact.geom1[:n], physics.data.contact.geom2[:n]
+
+    def touching(a, b) -> bool:
+        a, b = np.atleast_1d(a), np.atleast_1d(b)
+        return bool((np.isin(g1, a) & np.isin(g2, b) | np.isin(g1, b) & np.isin(g2, a)).any())
+
+    return (touching(ids["socket"], ids["left"]), touching(ids["peg"], ids["right"]),
+            touching(ids["socket"], ids["table"]), touching(ids["peg"], ids["table"]),
+            touching(ids["peg"], ids["pin"]))
+
+
+def observe(physics, s: dict, ee: list) -> dict:
+    """The truth's per-step sample: contact flags, both objects, the peg's tip, the socket's axis and
+    both grip sites."""
+    return {"flags": contact_flags(physics), "peg": s["peg"], "socket": s["socket"], "tip": s["tip"],
+            "axis": s["socket_axis"], "left_grip": ee[0][0], "right_grip": ee[1][0]}
+
+
+def _arm_share(grip: np.ndarray, obj: np.ndarray, held: np.ndarray, lift_from: float) -> np.ndarray:
+    """One arm's progress in [0, 1]: reach 0-0.4, grasp 0.5, lift 0.5-1 (10 cm above its rest)."""
+    d0 = max(np.linalg.norm(grip[0] - obj[0]), 1e-3)
+    reach = 0.4 * (1 - np.clip(np.linalg.norm(grip - obj, axis=1) / d0, 0, 1))
+    lift = np.clip((obj[:, 2] - lift_from) / LIFT, 0, 1)
+    return np.where(held, 0.5 + 0.5 * lift, reach)
+
+
+def progress(truth: dict[str, np.ndarray]) -> tuple[np.ndarray, dict]:
+    """Dense progress per control step, and no extra truth."""
+    flags = median_filter(truth["flags"].astype(np.uint8), size=(SMOOTH_STEPS, 1), mode="nearest").astype(bool)
+    left, right, socket_table, peg_table, pin = flags.T
+    peg, socket, tip = truth["peg"], truth["socket"], truth["tip"]
+    axis = truth["axis"] * np.sign(truth["axis"][:, :1])
+    held_socket, held_peg = left & ~socket_table, right & ~peg_table
+    arms = 0.5 * (_arm_share(truth["left_grip"], socket, held_socket, socket[0, 2])
+                  + _arm_share(truth["right_grip"], peg, held_peg, peg[0, 2]))
+    rel = tip - socket
+    along = np.sum(rel * axis, axis=1)  # the tip from the socket's centre along its axis
+    lateral = np.linalg.norm(rel - along[:, None] * axis, axis=1)
+    mouth = socket + MOUTH * axis
+    d_start = np.linalg.norm(tip - mouth, axis=1)
+    both = held_socket & held_peg
+    d0 = max(float(d_start[both][0]), 0.05) if both.any() else 1.0
+    bring = 1 - np.clip(d_start / d0, 0, 1)
+    depth = np.clip((MOUTH - along) / PIN_DEPTH, 0, 1)
+    inside = lateral < LATERAL_CLEARANCE + 0.004
+    p = 0.5 * arms
+    p = np.where(both, p + 0.25 * bring, p)
+    p = np.where(both & inside & (along < MOUTH), 0.75 + 0.24 * depth, p)
+    p = np.where(pin & ~socket_table & ~peg_table, 1.0, p)
+    return p.astype(np.float32), {}
