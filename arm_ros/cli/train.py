@@ -19,7 +19,7 @@ from arm_ros.cli.common import (
 from arm_ros.core import progress
 from arm_ros.core.errors import ArmError
 from arm_ros.model.config import ENCODERS, ModelConfig
-from arm_ros.training.config import DEFAULT_RECIPE, RECIPES, LabelOptions, TrainConfig
+from arm_ros.training.config import DEFAULT_RECIPE, RECIPES, STEP_SIZES, LabelOptions, TrainConfig
 
 RECIPE_FLAGS = {"d_model": "--d-model", "n_layers": "--layers", "n_heads": "--heads", "epochs": "--epochs",
                 "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
@@ -77,6 +77,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help=f"completion must hold K ticks to anchor progress at 1 (default: {ModelConfig.anchor_hold})")
     tr.add_argument("--regress-fraction", type=float, default=None, metavar="RHO",
                     help="progress lost per regressive second (default: measured on labels with progress, else 0.5)")
+    tr.add_argument("--step-size", choices=STEP_SIZES, default=TrainConfig.step_size,
+                    help="how much a progressive second counts in the progress curve: one step each (seconds) or "
+                         "its motion, so a slow second counts less (docs/training.md) "
+                         f"(default: {TrainConfig.step_size})")
     add_cache_args(tr)
     add_optimiser_args(tr)
     tr.add_argument("--stage-baseline", action="store_true",
@@ -153,7 +157,8 @@ def train_config(args: argparse.Namespace, recipe: dict):
                        weight_decay=args.weight_decay, warmup_steps=recipe["warmup_steps"], bf16=args.bf16,
                        augment=not args.no_augment, feature_noise=args.feature_noise,
                        camera_dropout=args.camera_dropout, chunk=args.chunk,
-                       regress_fraction=args.regress_fraction, device=args.device, seed=args.seed)
+                       regress_fraction=args.regress_fraction, step_size=args.step_size, device=args.device,
+                       seed=args.seed)
 
 
 def log(line: str) -> None:
@@ -215,6 +220,7 @@ def task_lines(checkpoint: Path, episodes: list) -> list[str]:
     cfg, _ = load_config(checkpoint)
     return [f"task {task!r}: {sum(e.task == task for e in episodes)} episodes, reference "
             f"{cfg.task_statistics(k)[0]:.1f} steps, regress fraction {cfg.task_statistics(k)[1]:.2f}"
+            + (f", motion scale {cfg.step_sizes(k).scale:.3g}" if cfg.step_sizes(k).scale else "")
             for k, task in enumerate(cfg.tasks)]
 
 

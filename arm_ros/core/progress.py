@@ -97,6 +97,34 @@ def motion_sizes(states: np.ndarray, spread: np.ndarray, scale: float) -> np.nda
     return np.linalg.norm(np.diff(states, axis=0) / spread, axis=1) / max(float(scale), 1e-9)
 
 
+@dataclass(frozen=True)
+class StepSizes:
+    """How much a progressive second counts, as the checkpoint says for a task: `scale` 0 counts every
+    progressive second as one step (the paper's rule, and every checkpoint from before sizes); above 0
+    a second counts its motion (`motion_sizes` with the training set's per-dimension `spread`)."""
+
+    scale: float = 0.0
+    spread: tuple[float, ...] = ()
+
+    def of(self, states: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray | None:
+        """The sizes of the intervals between (N, D) states (NaN, so 1, where a tick is not `valid`);
+        None when counting seconds."""
+        if self.scale <= 0:
+            return None
+        sizes = motion_sizes(states, np.asarray(self.spread), self.scale)
+        if valid is not None:
+            valid = np.asarray(valid, bool)
+            sizes[~(valid[1:] & valid[:-1])] = np.nan
+        return sizes
+
+    def between(self, previous: np.ndarray | None, state: np.ndarray) -> float:
+        """The size of one interval, for the running progress (1 without a previous state or a size)."""
+        if previous is None or self.scale <= 0:
+            return 1.0
+        size = float(motion_sizes(np.stack([previous, state]), np.asarray(self.spread), self.scale)[0])
+        return size if np.isfinite(size) else 1.0
+
+
 def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected", start: float = 0.0,
                sizes: np.ndarray | None = None) -> np.ndarray:
     """Progress in steps at each of the N+1 ticks around N interval predictions (`sizes`: each

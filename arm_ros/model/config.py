@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.presets import CAMERAS, STATE_DIM
+from arm_ros.core.progress import StepSizes
 
 ENCODERS = ("cnn", "clip")
 
@@ -48,6 +49,10 @@ class ModelConfig:
     # empty in checkpoints from before tasks were learned: the pooled pair then applies to every task
     task_ref_progress_steps: tuple[float, ...] = ()
     task_regress_fractions: tuple[float, ...] = ()
+    # how much a progressive second counts (core.progress.StepSizes): 0 = one step each; above 0 its
+    # motion in state_std units over this mean motion of a progressive training second; per task too
+    step_scale: float = 0.0
+    task_step_scales: tuple[float, ...] = ()
 
     def task_statistics(self, index: int | None) -> tuple[float, float]:
         """(reference step count, regress fraction) of the task at `index`; the pooled pair for an
@@ -55,6 +60,12 @@ class ModelConfig:
         if index is None or not self.task_ref_progress_steps:
             return self.ref_progress_steps, self.regress_fraction
         return self.task_ref_progress_steps[index], self.task_regress_fractions[index]
+
+    def step_sizes(self, index: int | None) -> StepSizes:
+        """How much a progressive second counts for the task at `index` (None or an old checkpoint:
+        the pooled scale)."""
+        scale = self.step_scale if index is None or not self.task_step_scales else self.task_step_scales[index]
+        return StepSizes(scale, tuple(self.state_std))
 
     def __post_init__(self) -> None:
         self.image_size = tuple(self.image_size)
@@ -111,6 +122,11 @@ class ModelConfig:
         elif not all(r > 0 for r in self.task_ref_progress_steps) or \
                 not all(0 <= f <= 1 for f in self.task_regress_fractions):
             out.append("task_ref_progress_steps must be positive and task_regress_fractions in [0, 1]")
+        if len(self.task_step_scales) not in (0, len(self.tasks)):
+            out.append(f"task_step_scales needs one value per task ({len(self.tasks)}) or none, "
+                       f"got {len(self.task_step_scales)}")
+        if not (self.step_scale >= 0 and all(v >= 0 for v in self.task_step_scales)):
+            out.append("step_scale and task_step_scales must be >= 0 (0: count seconds)")
         return out
 
     def to_dict(self) -> dict:

@@ -122,7 +122,8 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
         probs[1:] = interval
         progress = reconstruct_predictions(interval, comp, info.ref_steps, info.regress_fraction,
                                            opts.scoring.progress_mode, opts.scoring.completion_threshold,
-                                           engine.cfg.anchor_hold, opts.fragment, start)
+                                           engine.cfg.anchor_hold, opts.fragment, start,
+                                           info.steps.of(steps.state, steps.valid))
         out.append((probs, comp, progress, window_starts(steps.valid, engine.cfg.window)))
     return out
 

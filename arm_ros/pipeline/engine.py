@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from arm_ros.core.errors import ArmError
+from arm_ros.core.progress import StepSizes
 from arm_ros.model.checkpoint import ARM_KIND, load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
 from arm_ros.pipeline.backends import AMP, Calibration, model_device, select_encoder
@@ -38,6 +39,7 @@ class EngineTask:
     ref_steps: float
     regress_fraction: float
     note: str = ""
+    steps: StepSizes = StepSizes()  # how much a progressive second counts (ModelConfig.step_sizes)
 
 
 class Engine:
@@ -98,13 +100,14 @@ class Engine:
     def _new_task(self, instruction: str) -> EngineTask:
         if instruction in self.cfg.tasks:
             index = self.cfg.tasks.index(instruction)
-            return EngineTask(instruction, index, *self.cfg.task_statistics(index))
+            return EngineTask(instruction, index, *self.cfg.task_statistics(index), steps=self.cfg.step_sizes(index))
         if self.model.encoder.trainable:
             raise ArmError(f"{self.model_path or 'model'}: task {instruction!r} is not one of the checkpoint's tasks "
                            f"{list(self.cfg.tasks)}")
         note = (f"task {instruction!r} is not one of the checkpoint's tasks {list(self.cfg.tasks)}: scored by "
                 "CLIP's embedding of it, which the model was not trained on, with the pooled statistics")
-        return EngineTask(instruction, self.model.encoder.add_task(instruction), *self.cfg.task_statistics(None), note)
+        return EngineTask(instruction, self.model.encoder.add_task(instruction), *self.cfg.task_statistics(None), note,
+                          self.cfg.step_sizes(None))
 
     @torch.no_grad()
     def forward(self, feats: np.ndarray, states: np.ndarray, tasks: int | Sequence[int] | None = None

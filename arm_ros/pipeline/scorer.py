@@ -71,5 +71,6 @@ class CausalScorer:
         probs, comp = self.engine.forward(feats, states, self.task.index)
         newest = probs[0, -1] if len(self.steps) > 1 else None
         completion = float(comp[0, -1])
-        progress = self.running.update(newest, completion)
+        size = self.task.steps.between(self.steps[-2].state if len(self.steps) > 1 else None, state)
+        progress = self.running.update(newest, completion, size)
         return Score(newest, completion, progress, self.steps[0].tick, tuple(s.stamp_ns for s in self.steps))

@@ -18,6 +18,7 @@ RECIPES = {
               "warmup_steps": 1000},
 }
 DEFAULT_RECIPE = "cold-start"
+STEP_SIZES = ("seconds", "motion")  # how much a progressive second counts (core.progress.StepSizes)
 
 
 @dataclass
@@ -37,6 +38,7 @@ class TrainConfig:
     camera_dropout: float = 0.1
     chunk: int = 12  # ticks encoded together; must be >= window
     regress_fraction: float | None = None  # None: measured on labels with progress, else 0.5
+    step_size: str = "seconds"  # how much a progressive second counts: "seconds" (1 each) or "motion"
     device: str = "cpu"
     seed: int = 0
 

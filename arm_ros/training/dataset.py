@@ -28,14 +28,14 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import accumulate
+from arm_ros.core.progress import StepSizes, accumulate
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.io.discover import bag_task, find_bags
 from arm_ros.model.config import ModelConfig
 from arm_ros.model.losses import IGNORE
 from arm_ros.pipeline.cache import EpisodeSteps, read_steps
-from arm_ros.training.config import LabelOptions
+from arm_ros.training.config import STEP_SIZES, LabelOptions
 
 log = logging.getLogger("arm_ros.dataset")
 DEFAULT_REGRESS_FRACTION = 0.5  # when nothing else tells: a regressive second loses half
@@ -121,13 +121,13 @@ def measured_regress_fraction(episodes: list[Episode]) -> float | None:
     return float(np.mean(lost)) if lost else None
 
 
-def _fraction_ending_at(labels: np.ndarray, target: float) -> float | None:
-    """The regress fraction with which `labels` accumulate to `target` steps at the end, by
-    bisection (the final count falls as the fraction grows); None if no fraction in [0, 1] does."""
+def _fraction_ending_at(labels: np.ndarray, target: float, sizes: np.ndarray | None = None) -> float | None:
+    """The regress fraction with which `labels` (steps of `sizes`) accumulate to `target` steps at the
+    end, by bisection (the final count falls as the fraction grows); None if no fraction in [0, 1] does."""
     probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
 
     def final(rho: float) -> float:
-        return float(accumulate(probs, rho, "argmax")[-1])
+        return float(accumulate(probs, rho, "argmax", sizes=sizes)[-1])
 
     if not final(1.0) <= target <= final(0.0):
         return None
@@ -138,32 +138,53 @@ def _fraction_ending_at(labels: np.ndarray, target: float) -> float | None:
     return (low + high) / 2
 
 
-def recovery_regress_fraction(episodes: list[Episode]) -> float | None:
+def progressive_count(e: Episode, steps: StepSizes) -> float:
+    """The episode's progressive intervals, each counted by its size (one each when counting seconds)."""
+    sizes = steps.of(e.steps.state, e.steps.valid)
+    plus = e.labels.labels == 1
+    return float(plus.sum()) if sizes is None else float(np.where(np.isfinite(sizes), sizes, 1.0)[plus].sum())
+
+
+def recovery_regress_fraction(episodes: list[Episode], steps: StepSizes = StepSizes()) -> float | None:
     """The regress fraction tri-state labels alone imply: a successful episode that regressed and
     recovered ends complete, as a clean one does, so its net accumulated steps should equal the
     clean successful episodes' mean progressive count. Solved per such episode, averaged; None
     without both kinds of successful episodes (human/sim labels only)."""
-    done = [e.labels.labels for e in episodes if e.labels.success and e.labels.source != "pseudo"]
-    clean = [int((lab == 1).sum()) for lab in done if not (lab == -1).any()]
+    done = [e for e in episodes if e.labels.success and e.labels.source != "pseudo"]
+    clean = [progressive_count(e, steps) for e in done if not (e.labels.labels == -1).any()]
     if not clean:
         return None
-    found = [_fraction_ending_at(lab, float(np.mean(clean))) for lab in done if (lab == -1).any()]
+    found = [_fraction_ending_at(e.labels.labels, float(np.mean(clean)), steps.of(e.steps.state, e.steps.valid))
+             for e in done if (e.labels.labels == -1).any()]
     found = [f for f in found if f is not None]
     return float(np.mean(found)) if found else None
 
 
-def reference_steps(episodes: list[Episode]) -> float | None:
-    """Mean progressive count of the successful episodes, from human/sim labels when there are any
-    (pseudo-labels leave low-confidence intervals unlabelled, which would undercount); None without one."""
+def reference_steps(episodes: list[Episode], steps: StepSizes = StepSizes()) -> float | None:
+    """Mean progressive count (`progressive_count`) of the successful episodes, from human/sim labels
+    when there are any (pseudo-labels leave low-confidence intervals unlabelled, which would
+    undercount); None without one."""
     ok = [e for e in episodes if e.labels.success and e.labels.source != "pseudo"]
     ok = ok or [e for e in episodes if e.labels.success]
-    return max(float(np.mean([(e.labels.labels == 1).sum() for e in ok])), 1.0) if ok else None
+    return max(float(np.mean([progressive_count(e, steps) for e in ok])), 1.0) if ok else None
 
 
-def regress_fraction(episodes: list[Episode]) -> float | None:
+def motion_scale(episodes: list[Episode], spread: np.ndarray) -> float | None:
+    """The mean motion (core.progress.motion_sizes at scale 1) of the labelled progressive seconds between
+    valid ticks, human/sim labels first; None without one."""
+    human = [e for e in episodes if e.labels.source != "pseudo"]
+    moves = []
+    for e in human or episodes:
+        m = StepSizes(1.0, tuple(spread)).of(e.steps.state, e.steps.valid)
+        moves.append(m[(e.labels.labels == 1) & np.isfinite(m)])
+    moves = np.concatenate(moves) if moves else np.zeros(0)
+    return float(moves.mean()) if len(moves) and moves.mean() > 0 else None
+
+
+def regress_fraction(episodes: list[Episode], steps: StepSizes = StepSizes()) -> float | None:
     """Measured on labels with progress, else implied by recovered episodes; None when neither tells."""
     found = measured_regress_fraction(episodes)
-    return recovery_regress_fraction(episodes) if found is None else found
+    return recovery_regress_fraction(episodes, steps) if found is None else found
 
 
 def episode_tasks(episodes: list[Episode]) -> tuple[str, ...]:
@@ -180,19 +201,30 @@ def index_tasks(episodes: list[Episode], tasks: Sequence[str]) -> None:
         e.task_index = list(tasks).index(e.task)
 
 
-def dataset_statistics(episodes: list[Episode], fraction: float | None = None) -> dict:
+def dataset_statistics(episodes: list[Episode], fraction: float | None = None, step_size: str = "seconds") -> dict:
     """Normalisation, tasks and reconstruction statistics stored in the checkpoint: the reference step
     count (`reference_steps`) and the regress fraction (`fraction` if given, else `regress_fraction`)
     over all episodes, and the same per task, where a task without a successful episode (or whose
-    labels say nothing about regressions) takes the pooled value; 10 steps and 0.5 when nothing tells."""
+    labels say nothing about regressions) takes the pooled value; 10 steps and 0.5 when nothing tells.
+    `step_size` "motion" also stores the motion scale (`motion_scale`, pooled and per task) and counts
+    the reference steps in its sizes; "seconds" counts seconds (STEP_SIZES)."""
+    if step_size not in STEP_SIZES:
+        raise ArmError(f"step size must be one of {STEP_SIZES}, got {step_size!r}")
     states = np.concatenate([e.steps.state[e.steps.valid] for e in episodes])
-    ref = reference_steps(episodes) or 10.0
-    rho = regress_fraction(episodes) if fraction is None else fraction
-    rho = DEFAULT_REGRESS_FRACTION if rho is None else rho
+    spread = states.std(0) + 1e-3
     tasks = episode_tasks(episodes)
     per_task = [[e for e in episodes if e.task == task] for task in tasks]
-    task_ref = [reference_steps(eps) or ref for eps in per_task]
-    task_rho = [rho if fraction is not None or (own := regress_fraction(eps)) is None else own for eps in per_task]
-    return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple((states.std(0) + 1e-3).tolist()),
+    scale = (motion_scale(episodes, spread) or 0.0) if step_size == "motion" else 0.0
+    task_scale = [(motion_scale(eps, spread) or scale) if scale else 0.0 for eps in per_task]
+    pooled = StepSizes(scale, tuple(spread))
+    ref = reference_steps(episodes, pooled) or 10.0
+    rho = regress_fraction(episodes, pooled) if fraction is None else fraction
+    rho = DEFAULT_REGRESS_FRACTION if rho is None else rho
+    own = [StepSizes(v, tuple(spread)) for v in task_scale]
+    task_ref = [reference_steps(eps, st) or ref for eps, st in zip(per_task, own)]
+    task_rho = [rho if fraction is not None or (r := regress_fraction(eps, st)) is None else r
+                for eps, st in zip(per_task, own)]
+    return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple(spread.tolist()),
             "ref_progress_steps": ref, "regress_fraction": rho, "tasks": tasks,
-            "task_ref_progress_steps": tuple(task_ref), "task_regress_fractions": tuple(task_rho)}
+            "task_ref_progress_steps": tuple(task_ref), "task_regress_fractions": tuple(task_rho),
+            "step_scale": scale, "task_step_scales": tuple(task_scale) if scale else ()}

@@ -69,8 +69,9 @@ def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) ->
         out["sq"] = (p.progress[ok] - e.labels.progress[ok]) ** 2
     if cfg is not None:
         completion = completion_from_labels(e.labels.labels, e.labels.success)
-        ref, rho = cfg.task_statistics(cfg.tasks.index(e.task) if e.task in cfg.tasks else None)
-        own = label_progress(e.labels.labels, completion, ref, rho)
+        index = cfg.tasks.index(e.task) if e.task in cfg.tasks else None
+        ref, rho = cfg.task_statistics(index)
+        own = label_progress(e.labels.labels, completion, ref, rho, cfg.step_sizes(index).of(e.steps.state, e.steps.valid))
         out["sq_labels"] = (p.progress[ok] - own[ok]) ** 2
     t, probs = e.interval_target, p.probs[1:]
     mask = (t >= 0) & ~np.isnan(probs).any(1)

@@ -262,7 +262,7 @@ def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, 
         raise ArmError(f"no run of {cfg.window} valid ticks in the held-out bags: nothing to select a "
                          "checkpoint on (give other --val bags, or none)")
     torch.manual_seed(tc.seed)
-    model = ArmModel(replace(cfg, **dataset_statistics(train_eps, tc.regress_fraction)))
+    model = ArmModel(replace(cfg, **dataset_statistics(train_eps, tc.regress_fraction, tc.step_size)))
     index_tasks(train_eps + val_eps, model.cfg.tasks)
     if not model.encoder.trainable:
         model = frozen_features(model, train_eps + val_eps, tc, cache_dir)
