@@ -30,12 +30,18 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm label insertion/ --task "insert the peg into the socket"   # the labels files name the task
 
 keys: + or = progressive, 0 or space stagnant, - regressive, arrows move, shift+arrows select a range
-(then a label key labels all of it), Enter accepts the model's suggestion, Backspace clears, s toggles
-success, u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json beside each bag.
+(then a label key labels all of it), Enter accepts the model's suggestion, a accepts every interval the
+model is sure of, j jumps to the most uncertain unlabelled interval, Backspace clears, s toggles success,
+u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json beside each bag.
+With --model the episodes come in `arm queue`'s order (most informative first) and each opens at its
+most uncertain interval.
 One arm label per folder of bags: a second one over the same folder stops with the first one's pid.""")
     lb.add_argument("paths", nargs="+", metavar="BAG", help="bag directories, .mcap files, or folders of them")
     lb.add_argument("--model", default=None,
                     help="prefill the model's predictions as suggestions (default: none; frames at --image-size)")
+    lb.add_argument("--sure", type=float, default=0.9, metavar="P",
+                    help="with --model: the key a accepts the intervals where every view of the model (MIMO, "
+                         "causal, each overlapping window) gives one class at least P (default: 0.9)")
     lb.add_argument("--mode", choices=annotation.MODES, default=annotation.MODES[0],
                     help="with --model: `arm annotate`'s MIMO windows or the live node's causal window (default: mimo)")
     lb.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
@@ -60,6 +66,8 @@ def cmd_label(args: argparse.Namespace) -> int:
     from arm_ros.labeler.server import host_names, listen, make_app, serve, url
     from arm_ros.pipeline.cache import clean_cache
 
+    if not 0 < args.sure <= 1:
+        raise ArmError(f"--sure: a probability in (0, 1], got {args.sure:g}")
     if args.model and args.image_size:
         raise ArmError("--image-size: with --model the frames are the model's own size; give one or the other")
     tasks = task_choice(args)
@@ -78,12 +86,13 @@ def cmd_label(args: argparse.Namespace) -> int:
     try:
         session = LabelSession.open(bags or args.paths, preset, sampling,
                                     image_size=tuple(args.image_size or DEFAULT_IMAGE_SIZE),
-                                    cache_dir=args.cache, engine=engine, mode=args.mode, tasks=tasks)
+                                    cache_dir=args.cache, engine=engine, mode=args.mode, tasks=tasks,
+                                    sure=args.sure)
         token = secrets.token_urlsafe(16)
         done = sum(e.labelled() for e in session.episodes)
         total = sum(int(e.labelable.sum()) for e in session.episodes)
         print(f"labelling {len(session.episodes)} episode(s), {done}/{total} intervals labelled so far"
-              + (f", suggestions from {session.model_id}" if engine else ""))
+              + (f", suggestions from {session.model_id}, most informative first" if engine else ""))
         print(f"open {url(sock, args.host, token)}   (Ctrl+C to stop; labels autosave beside each bag)", flush=True)
         serve(make_app(session, token, host_names(args.host)), sock)
     finally:

@@ -8,6 +8,11 @@ where `labels_path()` finds them; the bag itself is only read. The file names th
 instruction when one is known (`arm label --task`/`--task-map`, the file's own, the bag's metadata.yaml,
 or the model's only task: core.tasks), and the model's suggestions are scored as that task.
 
+With a model the episodes are served in `arm queue`'s order (pipeline.queue: the most informative
+first, those a person labelled completely last), and each suggestion carries the intervals'
+uncertainty, the uncertain-first order and which intervals every view of the model is sure of, which
+the page accepts with one key.
+
 Each episode's revision is the sha256 of its labels file ("absent" without one): a save names the
 revision it changed and is refused with the current labels when the file moved on since (another tab,
 or another program writing the file), so nobody's labels are silently lost. Locks are per episode: a
@@ -40,6 +45,7 @@ from arm_ros.pipeline.cache import EpisodeSteps, encode_cached, read_steps
 
 if TYPE_CHECKING:  # torch is imported only when a model is given
     from arm_ros.pipeline.engine import Engine
+    from arm_ros.pipeline.queue import EpisodeRank
 
 log = logging.getLogger("arm_ros.labeler")
 
@@ -71,6 +77,7 @@ class LabelEpisode:
     success: bool
     suggestion: EpisodeAnnotation | None = None  # the model's outputs, when a model is given
     task: str | None = None  # the instruction written with the labels (core.tasks); None: none known
+    rank: EpisodeRank | None = None  # its place in `arm queue`'s order, when a model is given
 
     @property
     def labelable(self) -> np.ndarray:
@@ -147,8 +154,10 @@ class LabelSession:
     @classmethod
     def open(cls, paths: Sequence[str | Path], preset: Preset, sampling: Sampling, *,
              image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE, cache_dir: Path | None = None,
-             engine: Engine | None = None, mode: str = "mimo", tasks: TaskChoice = TaskChoice()) -> LabelSession:
-        """Decode every bag (with a progress bar), run the model over it if given, and resume its labels."""
+             engine: Engine | None = None, mode: str = "mimo", tasks: TaskChoice = TaskChoice(),
+             sure: float = 0.9) -> LabelSession:
+        """Decode every bag (with a progress bar), run the model over it if given, and resume its labels;
+        with a model, rank the episodes as `arm queue` does (an interval is sure at `sure`)."""
         if mode not in MODES:
             raise ArmError(f"mode must be one of {MODES}, got {mode!r}")
         bags = find_bags(paths)
@@ -161,10 +170,22 @@ class LabelSession:
             image_size = engine.cfg.image_size
         session = cls([], preset, sampling, tuple(image_size), cache_dir, engine.model_id if engine else None)
         for bag in tqdm(bags, desc="decoding", unit="bag"):
-            session.episodes.append(session._load(bag, engine, mode, tasks))
+            session.episodes.append(session._load(bag, engine, mode, tasks, sure))
+        if engine is not None:
+            session._queue_order()
         return session
 
-    def _load(self, bag: Path, engine: Engine | None, mode: str, tasks: TaskChoice) -> LabelEpisode:
+    def _queue_order(self) -> None:
+        """Put the episodes in `arm queue`'s order (the decoded steps kept follow their episodes)."""
+        from arm_ros.pipeline.queue import order
+
+        ranked = order([e.rank for e in self.episodes])
+        old = {id(e.rank): i for i, e in enumerate(self.episodes)}
+        moved = [old[id(r)] for r in ranked]
+        self.episodes = [self.episodes[i] for i in moved]
+        self._steps = OrderedDict((moved.index(i), steps) for i, steps in self._steps.items())
+
+    def _load(self, bag: Path, engine: Engine | None, mode: str, tasks: TaskChoice, sure: float) -> LabelEpisode:
         steps = read_steps(bag, self.preset, self.image_size, self.sampling, cache_dir=self.cache_dir)
         if len(steps) < 2:
             raise ArmError(f"{bag}: {len(steps)} tick(s) at {self.sampling.rate_hz:g} Hz; nothing to label")
@@ -176,6 +197,8 @@ class LabelSession:
                                steps.state, list(steps.warnings), [None] * (len(steps) - 1),
                                bool(suggestion.success) if suggestion is not None else False, suggestion, task)
         _resume(episode)
+        if engine is not None:
+            episode.rank = rank(engine, episode, steps, self.cache_dir, sure, suggestion if mode == "mimo" else None)
         self._remember(len(self.episodes), steps)
         return episode
 
@@ -264,6 +287,19 @@ def predict(engine: Engine, steps: EpisodeSteps, mode: str, cache_dir: Path | No
     return annotation
 
 
+def rank(engine: Engine, episode: LabelEpisode, steps: EpisodeSteps, cache_dir: Path | None, sure: float,
+         mimo: EpisodeAnnotation | None) -> EpisodeRank:
+    """The episode's place in `arm queue`'s order, given the labels and success flag its file holds
+    (none without a file: the flag shown then is the model's own, no evidence against it)."""
+    from arm_ros.pipeline.annotate import EncodedEpisode
+    from arm_ros.pipeline.queue import HumanLabels, score_episode
+
+    feats = encode_cached(engine.encoder, steps.images, steps.key, cache_dir)
+    human = HumanLabels(episode.labels, episode.success if episode.dest.is_file() else None)
+    return score_episode(engine, episode.bag, EncodedEpisode(steps.name, steps, feats, task=episode.task), human,
+                         sure, mimo)
+
+
 def _finite(values: np.ndarray, digits: int = 4) -> list:
     """A float array as JSON: rounded, None where NaN (JSON has no NaN)."""
     return [None if not np.isfinite(v) else round(float(v), digits) for v in np.asarray(values, np.float64).ravel()]
@@ -278,22 +314,30 @@ def joint_names(preset: Preset) -> list[str]:
 
 
 def suggestion_json(episode: LabelEpisode) -> dict | None:
-    """The model's interval labels (argmax) with their confidence, completion and progress, for the page."""
+    """The model's interval labels (argmax) with their confidence, completion and progress, and from its
+    rank each interval's uncertainty, the uncertain-first order and which it is sure of, for the page."""
     ann = episode.suggestion
     if ann is None:
         return None
     probs = ann.probs[1:]
     known = ~np.isnan(probs).any(1)
-    return {"labels": [int(p.argmax()) - 1 if ok else None for p, ok in zip(probs, known)],
+    body = {"labels": [int(p.argmax()) - 1 if ok else None for p, ok in zip(probs, known)],
             "confidence": [round(float(p.max()), 4) if ok else None for p, ok in zip(probs, known)],
             "probs": [_finite(p) if ok else None for p, ok in zip(probs, known)],
             "completion": _finite(ann.completion), "progress": _finite(ann.progress),
             "success": bool(ann.success)}
+    if episode.rank is not None:
+        body |= {"uncertainty": _finite(episode.rank.intervals.uncertainty), "order": episode.rank.uncertain_first(),
+                 "sure": (episode.rank.intervals.sure & known).tolist()}
+    return body
 
 
 def summary_json(session: LabelSession) -> list[dict]:
+    """The episode list, in the session's order (with a model: `arm queue`'s), with each score and reason."""
     return [{"index": i, "name": e.name, "intervals": len(e.labels), "labelable": int(e.labelable.sum()),
-             "labelled": e.labelled(), "success": e.success} for i, e in enumerate(session.episodes)]
+             "labelled": e.labelled(), "success": e.success,
+             "score": None if e.rank is None else round(e.rank.score, 2),
+             "reason": None if e.rank is None else e.rank.reason} for i, e in enumerate(session.episodes)]
 
 
 def episode_json(session: LabelSession, index: int) -> dict:

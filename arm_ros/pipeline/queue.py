@@ -198,10 +198,12 @@ def _peak(values: np.ndarray) -> int:
 
 
 def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: HumanLabels | None = None,
-                  sure: float = SURE) -> EpisodeRank:
-    """One model pass over one episode (MIMO through `annotate_episodes`, plus its causal windows) ->
-    its rank: the terms and score of the module docstring over the intervals a person has not labelled."""
-    (mimo,) = annotate_episodes(engine, [episode], AnnotateOptions(mode="mimo"))
+                  sure: float = SURE, mimo: EpisodeAnnotation | None = None) -> EpisodeRank:
+    """One model pass over one episode (MIMO through `annotate_episodes`, unless `mimo` is that annotation
+    already, plus its causal windows) -> its rank: the terms and score of the module docstring over the
+    intervals a person has not labelled."""
+    if mimo is None:
+        (mimo,) = annotate_episodes(engine, [episode], AnnotateOptions(mode="mimo"))
     signals = interval_signals(engine, episode, mimo, sure)
     steps = episode.steps
     labelable = steps.valid[:-1] & steps.valid[1:]

@@ -1,7 +1,9 @@
 """`arm label` in a real headless Chromium: an episode labelled by keystrokes is saved as typed, and a
 reload shows the same state; a save refused because another tab saved meanwhile (409) opens the
-conflict dialog, and merge (by key) or overwrite (by click) end in the file as chosen. The server is
-the real CLI in a subprocess, over a sample bag copy.
+conflict dialog, and merge (by key) or overwrite (by click) end in the file as chosen; with a model the
+episodes come in `arm queue`'s order, each opens at its most uncertain interval, `a` accepts every
+interval the model is sure of and `j` jumps to the most uncertain one left. The server is the real CLI
+in a subprocess, over sample bag copies.
 
 Needs Debian's chromium + chromium-driver; skipped (with the reason) only outside CI: under CI=true a
 missing browser fails the test, so the CI run cannot pass without it.
@@ -171,7 +173,7 @@ def test_model_suggestions_are_shaded_and_accepted_with_enter(browser, tmp_path)
             "return [...document.querySelectorAll('#timeline .suggested')].map(r => Number(r.getAttribute('fill-opacity')))")
         order = sorted(range(13), key=lambda i: suggestion["confidence"][i])
         assert opacity[order[0]] < opacity[order[-1]]  # shading follows the model's confidence
-        _keys(browser, (Keys.SHIFT, Keys.END), Keys.ENTER)  # select every interval, accept the model's labels
+        _keys(browser, Keys.HOME, (Keys.SHIFT, Keys.END), Keys.ENTER)  # select every interval, accept the model's labels
         dest = tmp_path / "bags" / f"{BAG.name}.labels.json"
         _wait_saved(browser, dest, suggestion["labels"], suggestion["success"])
         _keys(browser, Keys.HOME, "-")
@@ -217,5 +219,50 @@ def test_a_conflicting_save_is_merged_or_overwritten_as_chosen(browser, tmp_path
         _wait_conflict(browser)
         browser.find_element("id", "conflict-overwrite").click()  # keep mine, drop theirs
         _wait_saved(browser, dest, [1, 1, 0, -1, None, -1, -1] + [None] * 6, True)
+    finally:
+        server.stop()
+
+
+def _at(driver) -> dict:
+    """The episode shown and the interval the cursor is on (the page's own state)."""
+    return driver.execute_script("return {name: ep.name, cursor: cursor, order: ep.suggestion.order, "
+                                 "sure: ep.suggestion.sure, labels: ep.suggestion.labels, success: ep.suggestion.success,"
+                                 "title: document.getElementById('interval-title').textContent}")
+
+
+def test_queue_order_uncertain_first_and_one_key_accept(browser, tmp_path, capsys):
+    from arm_ros.cli import main
+
+    bags = tmp_path / "bags"
+    for name in ("episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall"):
+        shutil.copytree(ROOT / "bags" / name, bags / name)
+    cache, model = str(tmp_path / "cache"), str(ROOT / "models" / "arm_sim_cnn")
+    server = LabelServer([str(bags), "--preset", "trossen_aloha", "--cache", cache, "--model", model], tmp_path)
+    try:
+        browser.get(server.url)
+        _wait_ready(browser)
+        assert main(["queue", str(bags), "--preset", "trossen_aloha", "--cache", cache, "--model", model, "-n", "3"]) == 0
+        queued = [Path(line.split()[0]).name for line in capsys.readouterr().out.splitlines()]
+        listed = browser.execute_script("return summaries.map(s => s.name)")
+        assert listed == queued and len(listed) == 3  # the page lists them in arm queue's order
+        at = _at(browser)
+        assert at["name"] == queued[0]  # and opens the most informative one
+        unsure = [i for i in at["order"] if not at["sure"][i]]
+        assert len(unsure) >= 2 and any(at["sure"])
+        assert at["cursor"] == at["order"][0] and at["title"].startswith(f"interval {at['order'][0] + 1} of")
+
+        _keys(browser, "a")  # one key: every interval the model is sure of takes its label
+        dest = bags / f"{queued[0]}.labels.json"
+        accepted = [label if ok else None for label, ok in zip(at["labels"], at["sure"])]
+        _wait_saved(browser, dest, accepted, at["success"])
+        assert _at(browser)["cursor"] == unsure[0]  # then the most uncertain interval left
+        _keys(browser, "-")  # a person's label there; the cursor moves on to the next interval
+        accepted[unsure[0]] = -1
+        _wait_saved(browser, dest, accepted, at["success"])
+        _keys(browser, "j")
+        assert _at(browser)["cursor"] == unsure[1]  # j: the next most uncertain unlabelled interval
+        assert "accept every interval the model is sure of" in browser.find_element("id", "keys").text
+        _keys(browser, "n")
+        assert _at(browser)["name"] == queued[1]
     finally:
         server.stop()

@@ -3,6 +3,9 @@
 // the labels and the success flag. Reads carry the token in the URL, saves in the X-Arm-Token header
 // with the revision they change (If-Match: the episode's etag); a 409 means the file changed elsewhere
 // (another tab or program), and the person chooses in a dialog: take theirs, keep mine, or merge.
+// With a model the server lists the episodes in `arm queue`'s order and each suggestion carries the
+// intervals' uncertainty order and which ones the model is sure of: an episode opens at its most
+// uncertain unlabelled interval, j jumps to the next one, a accepts every sure interval at once.
 "use strict";
 
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
@@ -91,6 +94,39 @@ function setLabels(valueOf, what) {
 }
 
 function applyLabel(value) { setLabels(() => value, "label"); }
+
+function mostUncertain() {
+  // the most uncertain interval still unlabelled (the model's order), or null when none is left
+  if (!ep.suggestion || !ep.suggestion.order) return null;
+  const i = ep.suggestion.order.find((k) => ep.labels[k] === null && ep.labelable[k]);
+  return i === undefined ? null : i;
+}
+
+function jumpUncertain() {
+  const i = mostUncertain();
+  if (i === null) return say(ep.suggestion && ep.suggestion.order ? "no unlabelled interval left" :
+                                                                    "no model ranking (start arm label with --model)");
+  anchor = null;
+  cursor = i;
+  render();
+}
+
+function acceptSure() {
+  // one edit: the model's label on every unlabelled interval it is sure of (all its views agree)
+  const sug = ep.suggestion;
+  if (!sug || !sug.sure) return say("no model suggestions (start arm label with --model)");
+  const idx = sug.sure.flatMap((ok, i) => (ok && ep.labels[i] === null && ep.labelable[i] ? [i] : []));
+  if (!idx.length) return say("no unlabelled interval the model is sure of");
+  snapshot();
+  idx.forEach((i) => { ep.labels[i] = sug.labels[i]; });
+  count(idx.length);
+  anchor = null;
+  const next = mostUncertain();
+  if (next !== null) cursor = next;
+  queueSave();
+  render();
+  say(`accepted ${idx.length} interval${idx.length > 1 ? "s" : ""} the model is sure of`);
+}
 
 function acceptSuggestion() {
   if (!ep.suggestion) return say("no model suggestions (start arm label with --model)");
@@ -443,9 +479,10 @@ function renderSuggestion() {
 function renderEpisodeList() {
   const list = $("episode-list");
   list.replaceChildren(...summaries.map((s) => {
-    const li = el("li", { class: s.index === (ep && ep.index) ? "current" : "" });
+    const li = el("li", { class: [s.index === (ep && ep.index) ? "current" : "", s.score !== null ? "scored" : ""].join(" ").trim() });
     const complete = s.labelled >= s.labelable;
-    li.append(el("span", { class: "ep-name", title: s.name }, s.name));
+    li.append(el("span", { class: "ep-name", title: s.reason ? `${s.name}: ${s.reason}` : s.name }, s.name));
+    if (s.score !== null) li.append(el("span", { class: "ep-score", title: s.reason }, s.score.toFixed(1)));
     li.append(el("span", { class: complete ? "ep-count complete" : "ep-count" }, `${s.labelled}/${s.labelable}`));
     li.append(el("span", { class: s.success ? "ep-success yes" : "ep-success", title: "success" }, s.success ? "\u2713" : ""));
     li.addEventListener("click", () => openEpisode(s.index));
@@ -473,7 +510,8 @@ async function openEpisode(index) {
   }
   ep = opened.get(index);
   const first = ep.labels.findIndex((v, i) => v === null && ep.labelable[i]);
-  cursor = first < 0 ? 0 : first;
+  const uncertain = mostUncertain();
+  cursor = uncertain !== null ? uncertain : first < 0 ? 0 : first;
   anchor = null;
   history.replaceState(null, "", `${location.pathname}${location.search}#${index}`);
   buildFrames();
@@ -488,6 +526,8 @@ function onKey(e) {
   else if (k === "ArrowRight" || k === "ArrowLeft") move(k === "ArrowRight" ? 1 : -1, e.shiftKey);
   else if (k === "Home" || k === "End") move(k === "End" ? ep.labels.length : -ep.labels.length, e.shiftKey);
   else if (k === "Enter") acceptSuggestion();
+  else if (k === "a" || k === "A") acceptSure();
+  else if (k === "j" || k === "J") jumpUncertain();
   else if (k === "Backspace" || k === "Delete") applyLabel(null);
   else if (k === "s" || k === "S") toggleSuccess();
   else if (k === "u" || k === "U") undo();
