@@ -3,6 +3,6 @@ it takes (`encoding`; `backends` picks one: torch or OpenVINO, the precision, th
 the causal scorer of the live node and `--mode causal` (`scorer`), the on-disk
 step and feature caches, `arm annotate` and its per-frame outputs for policy training (`weights`),
 the annotation result and its ArmReward stream (`annotation`), annotation on a Ray cluster
-(`distributed`) and the offline replay of the intervention rules."""
-__all__ = ["annotate", "annotation", "backends", "cache", "distributed", "encoding", "engine", "replay", "scorer",
+(`distributed`), the offline replay of the intervention rules, and which episodes to label next (`queue`)."""
+__all__ = ["annotate", "annotation", "backends", "cache", "distributed", "encoding", "engine", "queue", "replay", "scorer",
            "weights"]

@@ -214,7 +214,7 @@ def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: Hum
     done = not todo.any()
     masked = {k: np.where(todo, getattr(signals, k), np.nan) for k in ("entropy", "windows", "causal", "p_regress")}
     final = _final_completion(mimo)
-    raw = {"fall": 0.0 if done else float(np.nan_to_num(np.nanmax(masked["p_regress"]) if todo.any() else 0.0)),
+    raw = {"fall": float(np.nanmax(masked["p_regress"], initial=0.0)),
            "success": 0.0 if done or human is None or human.success is None else abs(float(human.success) - final),
            **{k: 0.0 if done else _spread(masked[k]) for k in ("entropy", "windows", "causal")}}
     terms = {k: WEIGHTS[k] * v for k, v in raw.items()}
