@@ -44,18 +44,22 @@ PEG_TILT, SOCKET_TILT = 75.0, 60.0
 LIFT = 0.10  # a lift this high fills an arm's lift share
 
 
+def _x_axis(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The body's x axis in the world (the rotation matrix's first column), without building a Rotation."""
+    w, x, y, z = quat_wxyz
+    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+
+
 def state(physics) -> dict:
     """What the script's targets read: both objects' centres, the peg's yaw (folded: it looks the same
-    turned by 180 degrees), its tip (the end that goes in) and the socket's axis."""
+    turned by 180 degrees), its tip (the end that goes in, towards -x) and the socket's axis (towards +x)."""
     d = physics.named.data
     peg, socket = d.qpos[OBJECT_JOINT], d.qpos[SOCKET_JOINT]
-    peg_rot, socket_rot = (Rotation.from_quat(np.r_[q[4:7], q[3]]) for q in (peg, socket))
-    peg_axis = peg_rot.apply([1.0, 0, 0])
+    peg_axis, socket_axis = _x_axis(peg[3:7]), _x_axis(socket[3:7])
+    peg_axis = peg_axis if peg_axis[0] >= 0 else -peg_axis
     yaw = float(np.arctan2(peg_axis[1], peg_axis[0]))
-    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
-    tip = peg[:3] - PEG_HALF * peg_axis * np.sign(peg_axis[0] if abs(peg_axis[0]) > 1e-6 else 1.0)
-    return {"peg": peg[:3].copy(), "socket": socket[:3].copy(), "peg_yaw": yaw, "tip": tip,
-            "socket_axis": socket_rot.apply([1.0, 0, 0])}
+    return {"peg": peg[:3].copy(), "socket": socket[:3].copy(), "peg_yaw": yaw, "tip": peg[:3] - PEG_HALF * peg_axis,
+            "socket_axis": socket_axis if socket_axis[0] >= 0 else -socket_axis}
 
 
 class _Timeline(script.ArmTimeline):
@@ -102,6 +106,10 @@ def _duration(segments: list[Segment]) -> float:
     return sum(s.duration for s in segments)
 
 
+def _hold(duration: float) -> list[Segment]:
+    return [Segment(duration, None)] if duration > 0 else []
+
+
 def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[list[Segment], list[Segment]]:
     """Right-arm (peg) and left-arm (socket) segments for one episode of `variant`."""
     if variant not in VARIANTS:
@@ -118,7 +126,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                  Segment(1.0 * k, _on("peg", (off, side, 0.12), "pick", CLOSED)),
                  Segment(1.5 * k, _at(approach, "pick", CLOSED)),
                  Segment(3.0 * k, None)]
-        return right, left + [Segment(max(0.0, _duration(right) - _duration(left)), None)]
+        return right, left + _hold(_duration(right) - _duration(left))
     right = _pick("peg", PEG_GRASP, k)
     if variant in ("drop", "regrasp"):
         drop_at = MEET + [rng.uniform(0.12, 0.16), rng.uniform(-0.04, 0.04), rng.uniform(-0.08, -0.04)]
@@ -127,20 +135,19 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                   Segment(1.5 * k, None)]
         if variant == "drop":
             right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
-            return right, left + [Segment(max(0.0, _duration(right) - _duration(left)), None)]
+            return right, left + _hold(_duration(right) - _duration(left))
         right += _pick("peg", PEG_GRASP, k, yawed=True)  # from where it landed
-    if variant == "stall":
-        right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
     right += [Segment(1.5 * k, _at(approach, "pick", CLOSED))]
-    right += [Segment(max(0.0, _duration(left) - _duration(right)), None),  # until the socket is there
-              Segment(1.0 * k, _tip_to(0.03)),
+    right += _hold(_duration(left) - _duration(right))  # until the socket is there
+    if variant == "stall":  # both objects held still in the air, face to face
+        right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
+    right += [Segment(1.0 * k, _tip_to(0.03)),
               Segment(0.4 * k, None),
               Segment(0.6 * k, _tip_to(0.02)),
               Segment(0.3 * k, None),
               Segment(2.0 * k, _tip_to(-PIN_DEPTH - 0.005)),
               Segment(1.0 * k, None)]
-    left += [Segment(_duration(right) - _duration(left), None)]
-    return right, left
+    return right, left + _hold(_duration(right) - _duration(left))
 
 
 def orientations(ik, qpos0: np.ndarray) -> dict:
@@ -163,31 +170,42 @@ def timelines(variant: str, slowdown: float, rng: np.random.RandomState, ik, qpo
     return {1: _Timeline(right_segments, rot["right"]), 0: _Timeline(left_segments, rot["left"])}, rot["start"]
 
 
-def _geom_ids(physics) -> dict:
-    """Geom ids of the objects, each gripper's fingers and the table, looked up once per model."""
-    cached = getattr(physics, "_arm_insertion_ids", None)
+_PAIRS = {"left": ("socket", "left"), "right": ("peg", "right"), "socket_table": ("socket", "table"),
+          "peg_table": ("peg", "table"), "pin": ("peg", "pin")}  # contact_flags' order
+_CLASSES = ("peg", "socket", "pin", "table", "left", "right")  # what a geom is, for the contacts
+_WIDTH = len(_CLASSES) + 1
+
+
+def _pair_code(x: int, y: int) -> int:
+    """One number for an unordered pair of geom classes."""
+    return min(x, y) * _WIDTH + max(x, y)
+
+
+_PAIR_CODES = tuple(_pair_code(_CLASSES.index(x) + 1, _CLASSES.index(y) + 1) for x, y in _PAIRS.values())
+
+
+def _geom_classes(physics) -> np.ndarray:
+    """Per geom id its class (1 + index in _CLASSES; 0 for any other geom), built once per model: the
+    contacts are compared by class, not by name (by name they cost as much as a physics step)."""
+    cached = getattr(physics, "_arm_insertion_classes", None)
     if cached is None:
-        gid = lambda name: physics.model.name2id(name, "geom")  # noqa: E731
-        cached = {"peg": gid("red_peg"), "socket": [gid(f"socket-{i}") for i in range(1, 5)], "pin": gid("pin"),
-                  "table": gid("table"), **{side: [gid(f) for f in fingers] for side, fingers in FINGERS.items()}}
-        physics._arm_insertion_ids = cached
+        names = {"peg": ["red_peg"], "socket": [f"socket-{i}" for i in range(1, 5)], "pin": ["pin"],
+                 "table": ["table"], **{side: list(fingers) for side, fingers in FINGERS.items()}}
+        cached = np.zeros(physics.model.ngeom, np.int64)
+        for c, cls in enumerate(_CLASSES, 1):
+            cached[[physics.model.name2id(n, "geom") for n in names[cls]]] = c
+        physics._arm_insertion_classes = cached
     return cached
 
 
 def contact_flags(physics) -> tuple[bool, ...]:
     """(left gripper touches socket, right gripper touches peg, socket touches table, peg touches table,
     peg touches pin), as gym-aloha's reward reads contacts (the socket is its four walls, the pin apart)."""
-    ids = _geom_ids(physics)
+    classes = _geom_classes(physics)
     n = physics.data.ncon
-    g1, g2 = physics.data.contact.geom1[:n], physics.data.contact.geom2[:n]
-
-    def touching(a, b) -> bool:
-        a, b = np.atleast_1d(a), np.atleast_1d(b)
-        return bool((np.isin(g1, a) & np.isin(g2, b) | np.isin(g1, b) & np.isin(g2, a)).any())
-
-    return (touching(ids["socket"], ids["left"]), touching(ids["peg"], ids["right"]),
-            touching(ids["socket"], ids["table"]), touching(ids["peg"], ids["table"]),
-            touching(ids["peg"], ids["pin"]))
+    a, b = classes[physics.data.contact.geom1[:n]], classes[physics.data.contact.geom2[:n]]
+    seen = set((np.minimum(a, b) * _WIDTH + np.maximum(a, b)).tolist())
+    return tuple(code in seen for code in _PAIR_CODES)
 
 
 def observe(physics, s: dict, ee: list) -> dict:
