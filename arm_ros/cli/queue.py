@@ -61,8 +61,11 @@ def cmd_queue(args: argparse.Namespace) -> int:
     for r in todo[:args.n]:
         print(f"{str(r.bag):{width}}  {r.score:5.2f}  {r.reason}")
     if args.json:
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps({"model": engine.model_id, "episodes": [r.as_json() for r in ranks]}, indent=1))
+        try:
+            with atomic_path(args.json) as tmp:
+                tmp.write_text(json.dumps({"model": engine.model_id, "episodes": [r.as_json() for r in ranks]}, indent=1))
+        except OSError as exc:
+            raise ArmError(f"--json {args.json}: cannot write it ({exc.strerror or exc})") from None
     done = len(ranks) - len(todo)
     print(f"{min(args.n, len(todo))} of {len(todo)} episodes to label" + (f"; {done} labelled by a person left out"
           if done else "") + f"; model {engine.model_id}", file=sys.stderr)

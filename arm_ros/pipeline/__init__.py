@@ -4,5 +4,5 @@ the causal scorer of the live node and `--mode causal` (`scorer`), the on-disk
 step and feature caches, `arm annotate` and its per-frame outputs for policy training (`weights`),
 the annotation result and its ArmReward stream (`annotation`), annotation on a Ray cluster
 (`distributed`), the offline replay of the intervention rules, and which episodes to label next (`queue`)."""
-__all__ = ["annotate", "annotation", "backends", "cache", "distributed", "encoding", "engine", "queue", "replay", "scorer",
-           "weights"]
+__all__ = ["annotate", "annotation", "backends", "cache", "distributed", "encoding", "engine", "queue", "replay",
+           "scorer", "weights"]

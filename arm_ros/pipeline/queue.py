@@ -122,7 +122,8 @@ def _entropy(p: np.ndarray) -> np.ndarray:
 def _windows(valid: np.ndarray, window: int) -> list[tuple[int, int]]:
     """(first tick, length) of the causal window ending at each valid tick: the last <= `window` valid
     ticks, a gap starting afresh (CausalScorer's rule)."""
-    return [(max(a, t - window + 1), t - max(a, t - window + 1) + 1) for a, b in _valid_runs(valid) for t in range(a, b)]
+    starts = [(max(a, t - window + 1), t) for a, b in _valid_runs(valid) for t in range(a, b)]
+    return [(s, t - s + 1) for s, t in starts]
 
 
 @dataclass

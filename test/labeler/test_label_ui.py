@@ -225,9 +225,10 @@ def test_a_conflicting_save_is_merged_or_overwritten_as_chosen(browser, tmp_path
 
 def _at(driver) -> dict:
     """The episode shown and the interval the cursor is on (the page's own state)."""
-    return driver.execute_script("return {name: ep.name, cursor: cursor, order: ep.suggestion.order, "
-                                 "sure: ep.suggestion.sure, labels: ep.suggestion.labels, success: ep.suggestion.success,"
-                                 "title: document.getElementById('interval-title').textContent}")
+    return driver.execute_script("""
+        const s = ep.suggestion;
+        return {name: ep.name, cursor: cursor, order: s.order, sure: s.sure, labels: s.labels, success: s.success,
+                title: document.getElementById('interval-title').textContent};""")
 
 
 def test_queue_order_uncertain_first_and_one_key_accept(browser, tmp_path, capsys):
@@ -241,7 +242,7 @@ def test_queue_order_uncertain_first_and_one_key_accept(browser, tmp_path, capsy
     try:
         browser.get(server.url)
         _wait_ready(browser)
-        assert main(["queue", str(bags), "--preset", "trossen_aloha", "--cache", cache, "--model", model, "-n", "3"]) == 0
+        assert main(["queue", str(bags), "--preset", "trossen_aloha", "--cache", cache, "--model", model]) == 0
         queued = [Path(line.split()[0]).name for line in capsys.readouterr().out.splitlines()]
         listed = browser.execute_script("return summaries.map(s => s.name)")
         assert listed == queued and len(listed) == 3  # the page lists them in arm queue's order
