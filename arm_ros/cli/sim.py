@@ -28,8 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "project's own data (default: 0)")
     rec.add_argument("--eval-seeds", action="store_true", help="allow seeds >= 1000 (kept for external evaluation)")
     rec.add_argument("--task", choices=tuple(TASKS), default="transfer",
-                     help="transfer (the cube, right to left) or long (three transfers with set-downs between, "
-                          "about 125-150 s at slowdown 3) (default: transfer)")
+                     help="transfer (the cube, right to left), long (three transfers with set-downs between, "
+                          "about 125-150 s at slowdown 3) or insertion (the peg into the socket, both arms) "
+                          "(default: transfer)")
     rec.add_argument("--variants", default=None,
                      help="comma-separated variants, cycled in order (default: all of the task's: transfer "
                           "success,drop,regrasp,stall,miss; long success and drop/regrasp/stall/miss "
