@@ -13,10 +13,10 @@ The insertion is closed loop, as a teleoperator's is: the right arm first stops 
 few centimetres in front of the socket's mouth, then corrects its command by the error it sees (the
 held peg sags and tilts in the gripper), then slides the peg in slowly along the socket's axis.
 
-Progress from the sim state: each arm's share (reach, grasp, lift its object 10 cm) fills 0.5; with
-both objects in the air, bringing the peg's tip to the socket's mouth fills 0.25; the peg's tip
-going into the socket (2 cm from the mouth to the pin) the last 0.25, and 1 once the peg touches the
-pin with both objects off the table: gym-aloha's reward 4.
+Progress from the sim state: both arms' shares (each: reach, grasp, carry its object to its meeting
+position) fill 0.5; with both objects in the air, bringing the peg's tip the last 10 cm to the
+socket's mouth fills 0.25; the tip going into the socket (2 cm from the mouth to the pin) the rest,
+and 1 once the peg touches the pin with both objects off the table: gym-aloha's reward 4.
 """
 from __future__ import annotations
 
@@ -37,11 +37,17 @@ PIN_DEPTH = 0.02  # from the mouth to the pin's end: how deep the tip goes befor
 LATERAL_CLEARANCE = 0.008  # the peg (2 cm square) inside the socket's bore (3.6 cm square)
 MEET = np.array([0.0, 0.5, 0.22])  # where the socket's mouth waits for the peg
 SOCKET_AT = MEET - [MOUTH, 0, 0]  # the socket's centre there
+APPROACH = 0.10  # the peg's tip stops this far in front of the mouth when it arrives
+PEG_AT = MEET + [PEG_HALF + APPROACH, 0, 0]  # the peg's centre then
+INSIDE = LATERAL_CLEARANCE + 0.004  # the tip's centre this near the socket's axis is in its bore (a tilted peg's too)
+# Grip-site offsets from each object's centre. The peg's is below where the fingertips can go (they meet
+# the table first): the gripper closes as low as it gets, and the peg hangs from the fingertips.
 PEG_GRASP = (0.0, 0.0, 0.03)
 SOCKET_GRASP = (0.0, 0.0, 0.01)
 MISS_OFFSET = (0.10, 0.12)  # the miss variant's grip site past the peg's end, metres from its centre along x
+# Each gripper's tilt down from its starting pose, degrees. At 60 the right one's fingertips meet the
+# table above the 2 cm peg and it pivots 30 degrees in the grasp; at 90 they cannot close on it.
 PEG_TILT, SOCKET_TILT = 75.0, 60.0
-LIFT = 0.10  # a lift this high fills an arm's lift share
 
 
 def _x_axis(quat_wxyz: np.ndarray) -> np.ndarray:
@@ -87,8 +93,7 @@ def _tip_to(gap: float, grip: float = CLOSED):
     """The right arm's command moved by the error between the peg's tip and the point `gap` in front of
     the socket's mouth along its axis (negative: inside)."""
     def target(s: dict):
-        axis = s["socket_axis"] * np.sign(s["socket_axis"][0])
-        goal = s["socket"] + (MOUTH + gap) * axis
+        goal = s["socket"] + (MOUTH + gap) * s["socket_axis"]
         return s["command"] + (goal - s["tip"]), "pick", grip
     return target
 
@@ -116,7 +121,6 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
         raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
     k = slowdown
     left = _pick("socket", SOCKET_GRASP, k) + [Segment(1.5 * k, _at(SOCKET_AT + SOCKET_GRASP, "pick", CLOSED))]
-    approach = MEET + [PEG_HALF + 0.10, 0, 0.0]  # the peg's centre 10 cm before its tip reaches the mouth
     if variant == "miss":
         off = rng.uniform(*MISS_OFFSET)
         side = rng.uniform(-0.01, 0.01)
@@ -124,7 +128,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                  Segment(1.0 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", OPEN)),
                  Segment(0.6 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", CLOSED)),
                  Segment(1.0 * k, _on("peg", (off, side, 0.12), "pick", CLOSED)),
-                 Segment(1.5 * k, _at(approach, "pick", CLOSED)),
+                 Segment(1.5 * k, _at(PEG_AT + PEG_GRASP, "pick", CLOSED)),
                  Segment(3.0 * k, None)]
         return right, left + _hold(_duration(right) - _duration(left))
     right = _pick("peg", PEG_GRASP, k)
@@ -137,7 +141,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
             right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
             return right, left + _hold(_duration(right) - _duration(left))
         right += _pick("peg", PEG_GRASP, k, yawed=True)  # from where it landed
-    right += [Segment(1.5 * k, _at(approach, "pick", CLOSED))]
+    right += [Segment(1.5 * k, _at(PEG_AT + PEG_GRASP, "pick", CLOSED))]
     right += _hold(_duration(left) - _duration(right))  # until the socket is there
     if variant == "stall":  # both objects held still in the air, face to face
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
@@ -151,8 +155,8 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
 
 
 def orientations(ik, qpos0: np.ndarray) -> dict:
-    """Both grippers tilted 60 degrees down from their starting poses, fingers closing along y; the
-    right one also turned with a fallen peg's yaw for a regrasp."""
+    """Both grippers tilted down from their starting poses (PEG_TILT, SOCKET_TILT), fingers closing along
+    y; the right one also turned with a fallen peg's yaw for a regrasp."""
     poses = [ik.site_pose(qpos0, arm) for arm in (0, 1)]
     side = {arm: Rotation.from_matrix(poses[arm][1]) for arm in (0, 1)}
     right_down = side[1] * Rotation.from_euler("y", PEG_TILT, degrees=True)
@@ -215,35 +219,32 @@ def observe(physics, s: dict, ee: list) -> dict:
             "axis": s["socket_axis"], "left_grip": ee[0][0], "right_grip": ee[1][0]}
 
 
-def _arm_share(grip: np.ndarray, obj: np.ndarray, held: np.ndarray, lift_from: float) -> np.ndarray:
-    """One arm's progress in [0, 1]: reach 0-0.4, grasp 0.5, lift 0.5-1 (10 cm above its rest)."""
+def _arm_share(grip: np.ndarray, obj: np.ndarray, held: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """One arm's progress in [0, 1]: reach 0-0.4, grasp 0.5, carry its object to its meeting position
+    0.5-1 (the distance left, relative to where it was first grasped)."""
     d0 = max(np.linalg.norm(grip[0] - obj[0]), 1e-3)
     reach = 0.4 * (1 - np.clip(np.linalg.norm(grip - obj, axis=1) / d0, 0, 1))
-    lift = np.clip((obj[:, 2] - lift_from) / LIFT, 0, 1)
-    return np.where(held, 0.5 + 0.5 * lift, reach)
+    to_goal = np.linalg.norm(obj - goal, axis=1)
+    carry_from = max(float(to_goal[held][0]), 0.05) if held.any() else 1.0
+    return np.where(held, 0.5 + 0.5 * (1 - np.clip(to_goal / carry_from, 0, 1)), reach)
 
 
 def progress(truth: dict[str, np.ndarray]) -> tuple[np.ndarray, dict]:
     """Dense progress per control step, and no extra truth."""
     flags = median_filter(truth["flags"].astype(np.uint8), size=(SMOOTH_STEPS, 1), mode="nearest").astype(bool)
     left, right, socket_table, peg_table, pin = flags.T
-    peg, socket, tip = truth["peg"], truth["socket"], truth["tip"]
-    axis = truth["axis"] * np.sign(truth["axis"][:, :1])
+    peg, socket, tip, axis = truth["peg"], truth["socket"], truth["tip"], truth["axis"]
     held_socket, held_peg = left & ~socket_table, right & ~peg_table
-    arms = 0.5 * (_arm_share(truth["left_grip"], socket, held_socket, socket[0, 2])
-                  + _arm_share(truth["right_grip"], peg, held_peg, peg[0, 2]))
+    arms = 0.5 * (_arm_share(truth["left_grip"], socket, held_socket, SOCKET_AT)
+                  + _arm_share(truth["right_grip"], peg, held_peg, PEG_AT))  # both arms' mean share
     rel = tip - socket
     along = np.sum(rel * axis, axis=1)  # the tip from the socket's centre along its axis
     lateral = np.linalg.norm(rel - along[:, None] * axis, axis=1)
-    mouth = socket + MOUTH * axis
-    d_start = np.linalg.norm(tip - mouth, axis=1)
+    bring = 1 - np.clip(np.linalg.norm(tip - (socket + MOUTH * axis), axis=1) / APPROACH, 0, 1)
     both = held_socket & held_peg
-    d0 = max(float(d_start[both][0]), 0.05) if both.any() else 1.0
-    bring = 1 - np.clip(d_start / d0, 0, 1)
     depth = np.clip((MOUTH - along) / PIN_DEPTH, 0, 1)
-    inside = lateral < LATERAL_CLEARANCE + 0.004
     p = 0.5 * arms
     p = np.where(both, p + 0.25 * bring, p)
-    p = np.where(both & inside & (along < MOUTH), 0.75 + 0.24 * depth, p)
+    p = np.where(both & (lateral < INSIDE) & (along < MOUTH), 0.75 + 0.24 * depth, p)
     p = np.where(pin & ~socket_table & ~peg_table, 1.0, p)
     return p.astype(np.float32), {}
