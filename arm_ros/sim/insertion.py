@@ -128,7 +128,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                  Segment(1.0 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", OPEN)),
                  Segment(0.6 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", CLOSED)),
                  Segment(1.0 * k, _on("peg", (off, side, 0.12), "pick", CLOSED)),
-                 Segment(1.5 * k, _at(PEG_AT + PEG_GRASP, "pick", CLOSED)),
+                 Segment(1.5 * k, _at(PEG_AT, "pick", CLOSED)),
                  Segment(3.0 * k, None)]
         return right, left + _hold(_duration(right) - _duration(left))
     right = _pick("peg", PEG_GRASP, k)
@@ -141,7 +141,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
             right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
             return right, left + _hold(_duration(right) - _duration(left))
         right += _pick("peg", PEG_GRASP, k, yawed=True)  # from where it landed
-    right += [Segment(1.5 * k, _at(PEG_AT + PEG_GRASP, "pick", CLOSED))]
+    right += [Segment(1.5 * k, _at(PEG_AT, "pick", CLOSED))]
     right += _hold(_duration(left) - _duration(right))  # until the socket is there
     if variant == "stall":  # both objects held still in the air, face to face
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
