@@ -16,6 +16,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
+
 from arm_ros.core.errors import BagError
 from arm_ros.core.labels import SUFFIXES as LABELS_SUFFIXES
 from arm_ros.core.tasks import TaskChoice, resolve_task
@@ -167,8 +169,6 @@ def metadata_task(bag: Path) -> str | None:
     custom_data: {task: ...}`, a str -> str map rosbag2 keeps for users), or None: no metadata.yaml,
     no custom_data or no task in it. A storage file counts as its directory's bag when that directory's
     metadata.yaml lists it."""
-    import yaml
-
     meta = bag / METADATA if bag.is_dir() else bag.parent / METADATA
     if not meta.is_file():
         return None
