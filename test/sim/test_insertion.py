@@ -42,8 +42,8 @@ def runs():
 
 
 def _falls(ticks: np.ndarray) -> np.ndarray:
-    """Seconds in which progress fell by over 0.1: an object dropped."""
-    return np.flatnonzero(np.diff(ticks) < -0.1)
+    """Seconds in which progress fell by over 0.05: an object dropped (the peg's share lost)."""
+    return np.flatnonzero(np.diff(ticks) < -0.05)
 
 
 def _longest_flat_s(p: np.ndarray, tol: float = 0.01) -> float:
@@ -69,8 +69,9 @@ def test_success_inserts_the_peg(runs):
 
 def test_drop_falls_and_stays_down(runs):
     r = runs("drop")
-    assert len(_falls(r.ticks))
-    assert r.p[-1] < r.p.max() - 0.1 and r.p[-1] < 0.5 and r.reward < 4
+    falls = _falls(r.ticks)
+    assert len(falls) and r.ticks[falls[0] + 1:].max() < 0.35  # down to about one arm's share, and it stays
+    assert r.p[-1] < r.p.max() - 0.05 and r.reward < 4
     assert r.sim.truth["peg"][-1, 2] < 0.02  # the peg lies on the table
 
 
