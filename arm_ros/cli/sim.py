@@ -1,4 +1,4 @@
-"""`arm sim record`: scripted ALOHA episodes (transfer cube, the long-horizon task) as rosbag2 MCAP with
+"""`arm sim record`: scripted ALOHA episodes (transfer cube, the long-horizon task, the insertion) as rosbag2 MCAP with
 ground truth beside them (docs/sim.md)."""
 from __future__ import annotations
 
