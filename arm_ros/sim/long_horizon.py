@@ -30,6 +30,9 @@ CUBE_REST_Z = 0.02  # the cube's centre resting on the table (its half size)
 SET_DOWN_HEIGHT = 0.08  # the cube's height above its resting place when the left gripper lets it go
 HANDOVER_SHARE = 0.85  # of a put-down stage, the part the transfer fills
 STEPS_PER_TICK = 50  # control steps per 1 Hz tick (gym-aloha's 50 Hz control)
+RIGHT_FOREARM_ROLL = "vx300s_right/forearm_roll"
+YAW_TOLERANCE = np.radians(2.0)  # a cube this little the wrong way is picked as it lies
+LYING_MARGIN = 0.01  # the cube's centre at most this far above its resting height: lying on the table
 
 OBJECT_JOINT = transfer.OBJECT_JOINT
 observe = transfer.observe
@@ -48,10 +51,26 @@ def face_yaw(quat_wxyz: np.ndarray) -> float:
     return float((np.arctan2(side[1], side[0]) + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
+def reachable_yaw(yaw: float, forearm_roll: float) -> float:
+    """The right gripper's yaw for picking a cube whose faces are at `yaw` (folded into [-45, 45]), turned
+    the way its wrist can turn from where it is. The first pick leaves the arm with forearm roll and
+    wrist rotate at opposite joint limits (+-pi): from there the IK can yaw the pitched gripper one way
+    only, and a cube set down 20 degrees the other way made it stall against the limits, then jump to
+    another solution and shove the cube away (stage 2 failed in most seeds). A cube looks the same
+    every 90 degrees, so the same faces are also reachable at yaw -+ 90 in the free direction."""
+    wrong_way = yaw > YAW_TOLERANCE if forearm_roll > 0 else yaw < -YAW_TOLERANCE
+    return yaw - np.copysign(np.pi / 2, yaw) if wrong_way else yaw
+
+
 def state(physics) -> dict:
-    """What the script's targets read: the cube's position and the yaw of its side faces."""
+    """What the script's targets read: the cube's position and the yaw of its side faces, turned the way
+    the right wrist can turn while the cube lies on the table (only the right arm picks it there; the
+    left gripper's handover grasp in the air reads the folded yaw)."""
     box = physics.named.data.qpos[OBJECT_JOINT]
-    return {"cube": box[:3].copy(), "cube_yaw": face_yaw(box[3:7])}
+    yaw = face_yaw(box[3:7])
+    if box[2] < CUBE_REST_Z + LYING_MARGIN:
+        yaw = reachable_yaw(yaw, float(physics.named.data.qpos[RIGHT_FOREARM_ROLL][0]))
+    return {"cube": box[:3].copy(), "cube_yaw": yaw}
 
 
 def parse(variant: str) -> tuple[str, int | None]:
