@@ -150,7 +150,8 @@ def test_every_precision_passes_the_gate_and_matches_torch(clip_ckpt, user, refe
     steps = read_steps(BAG, trossen, (32, 32))
     got, want = engine.encode(steps.images), reference.encode(steps.images)
     assert got.shape == want.shape and cosines(got, want).min() >= backends.GATE_MIN_COSINE
-    assert engine.model.encoder.clip is None  # the torch CLIP is freed once OpenVINO runs the tower
+    clip = engine.model.encoder.clip  # torch's vision tower is freed once OpenVINO runs it; the text tower
+    assert clip.vision_model is None and clip.text_model is not None  # stays to embed a new instruction
 
 
 def test_int8_calibrated_on_black_frames_is_refused(clip_ckpt, user, reference, tmp_path):
