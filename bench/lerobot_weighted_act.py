@@ -95,7 +95,7 @@ def train(args: argparse.Namespace) -> dict:
         loss.backward()
         optimizer.step()
         optimizer.zero_grad()
-        losses.append(float(loss))
+        losses.append(loss.item())
     seconds = time.perf_counter() - start
     w = np.concatenate(drawn)
     k = max(1, len(losses) // 10)
