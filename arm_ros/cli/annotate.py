@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "round((t - t0) * fps)); default: one frame per message of the first state topic")
     an.add_argument("--dataset-episodes", type=Path, default=None, metavar="FILE",
                     help="a LeRobot dataset, its meta/episodes parquet (or episodes.jsonl), or a CSV with a length "
-                         "column: refuse unless every episode has as many frames as the annotation")
+                         "column: refuse unless its fps (meta/info.json) is --fps and every episode has the "
+                         "annotation's frame count and index range (dataset_from_index/dataset_to_index)")
     an.add_argument("--stats-from", type=Path, default=None, metavar="DIR",
                     help="weigh on the statistics (L_mean, mu, sigma) of an earlier annotation's awbc_stats.json")
     an.add_argument("--emit-labels", action="store_true",
