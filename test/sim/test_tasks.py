@@ -61,7 +61,7 @@ def _stage_of(sim, step: int) -> int:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["success", "drop2", "regrasp2", "stall2", "drop3"])
+@pytest.mark.parametrize("variant", ["success", "miss1", "drop2", "regrasp2", "stall2", "drop3", "stall3"])
 def test_long_variant_does_what_its_name_says(long_runs, variant):
     sim = _long(long_runs, variant)
     p = sim.progress
@@ -82,7 +82,23 @@ def test_long_variant_does_what_its_name_says(long_runs, variant):
         if variant.startswith("drop"):
             assert p[-1] < stage / 3 and p[-1] < p.max() - 0.1  # fell in its stage and stayed down
             assert len(starts) == stage
-    if variant == "stall2":  # the hesitation lengthens stage 2 only
-        clean = np.diff(_long(long_runs, "success").extra["stage_start_steps"]) * sim.dt
-        stalled = np.diff(starts) * sim.dt
-        assert abs(stalled[0] - clean[0]) < 0.5 and stalled[1] - clean[1] > 2.0
+    if variant.startswith("miss"):  # the gripper closed beside the cube: it never left its stage
+        stage = int(variant[-1])
+        assert len(starts) == stage and p[-1] < (stage - 1 + 0.5) / 3
+    if variant.startswith("stall"):  # the hesitation lengthens its own stage only
+        clean_sim = _long(long_runs, "success")
+        lengths = lambda run: np.diff([*run.extra["stage_start_steps"], run.n_steps]) * run.dt  # noqa: E731
+        stage, clean, stalled = int(variant[-1]), lengths(clean_sim), lengths(sim)
+        others = [k for k in range(3) if k != stage - 1]
+        assert np.all(np.abs(stalled[others] - clean[others]) < 0.5) and stalled[stage - 1] - clean[stage - 1] > 2.0
+
+
+@pytest.mark.slow
+def test_long_success_on_the_cold_start_rig():
+    """Seed 700 on the cold-start rig (slowdown 3.09, warp 3): its cube lands 22 degrees askew after the
+    first set-down, the way the right wrist could not turn from where the first pick left it; the
+    second pick used to shove the cube away and the episode ended at 0.62 (long_horizon.reachable_yaw)."""
+    spec = plan(1, 700, ["success"], (2.7, 3.3), warp=3.0, rig="moved", task="long")[0]
+    sim = simulate(spec)
+    assert sim.progress[-1] == 1.0 and len(sim.extra["stage_starts"]) == 3
+    assert sim.n_steps * sim.dt > 90
