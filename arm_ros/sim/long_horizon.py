@@ -55,11 +55,11 @@ def reachable_yaw(yaw: float, forearm_roll: float) -> float:
     """The right gripper's yaw for picking a cube whose faces are at `yaw` (folded into [-45, 45]), turned
     the way its wrist can turn from where it is. The first pick leaves the arm with forearm roll and
     wrist rotate at opposite joint limits (+-pi): from there the IK can yaw the pitched gripper one way
-    only, and a cube set down 20 degrees the other way made it stall against the limits, then jump to
+    only (to negative yaw with the roll at +pi, to positive at -pi), and a cube set down 20 degrees the other way made it stall against the limits, then jump to
     another solution and shove the cube away (stage 2 failed in most seeds). A cube looks the same
     every 90 degrees, so the same faces are also reachable at yaw -+ 90 in the free direction."""
     wrong_way = yaw > YAW_TOLERANCE if forearm_roll > 0 else yaw < -YAW_TOLERANCE
-    return yaw - np.copysign(np.pi / 2, yaw) if wrong_way else yaw
+    return float(yaw - np.copysign(np.pi / 2, yaw)) if wrong_way else yaw
 
 
 def state(physics) -> dict:
