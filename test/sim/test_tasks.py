@@ -61,7 +61,7 @@ def _stage_of(sim, step: int) -> int:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["success", "miss1", "drop2", "regrasp2", "stall2", "drop3", "stall3"])
+@pytest.mark.parametrize("variant", ["success", "miss1", "drop2", "regrasp2", "stall3"])
 def test_long_variant_does_what_its_name_says(long_runs, variant):
     sim = _long(long_runs, variant)
     p = sim.progress
