@@ -119,10 +119,9 @@ class StepSizes:
 
     def between(self, previous: np.ndarray | None, state: np.ndarray) -> float:
         """The size of one interval, for the running progress (1 without a previous state or a size)."""
-        if previous is None or self.scale <= 0:
+        if previous is None:
             return 1.0
-        size = float(motion_sizes(np.stack([previous, state]), np.asarray(self.spread), self.scale)[0])
-        return size if np.isfinite(size) else 1.0
+        return float(step_sizes(1, self.of(np.stack([previous, state])))[0])
 
 
 def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected", start: float = 0.0,

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import StepSizes, accumulate
+from arm_ros.core.progress import StepSizes, accumulate, step_sizes
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.io.discover import bag_task, find_bags
@@ -140,9 +140,8 @@ def _fraction_ending_at(labels: np.ndarray, target: float, sizes: np.ndarray | N
 
 def progressive_count(e: Episode, steps: StepSizes) -> float:
     """The episode's progressive intervals, each counted by its size (one each when counting seconds)."""
-    sizes = steps.of(e.steps.state, e.steps.valid)
-    plus = e.labels.labels == 1
-    return float(plus.sum()) if sizes is None else float(np.where(np.isfinite(sizes), sizes, 1.0)[plus].sum())
+    labels = e.labels.labels
+    return float(step_sizes(len(labels), steps.of(e.steps.state, e.steps.valid))[labels == 1].sum())
 
 
 def recovery_regress_fraction(episodes: list[Episode], steps: StepSizes = StepSizes()) -> float | None:
