@@ -1,12 +1,15 @@
 """Topic presets: which topics carry the three cameras and the 14-D joint state of a robot.
 
 A preset is a YAML file in `config/presets/` chosen by name (`agilex`, `trossen_aloha`,
-`joint_states14`) or a path to a user's own file of the same shape.
+`joint_states14`, `lerobot_aloha`) or a path to a user's own file of the same shape. An optional
+`lerobot:` section, of the same shape (`cameras`, `state`), maps a LeRobot dataset's feature keys
+instead of topics (`observation.images.cam_high`, `observation.state` with the joint `names` to pick, in
+ARM's order: io.lerobot_dataset), so one preset reads a robot's bags and the datasets made of them.
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NoReturn
 
@@ -39,6 +42,7 @@ class Preset:
     cameras: dict[str, str]  # camera name (CAMERAS) -> base topic
     state: tuple[StateSource, ...]  # left arm first, then right arm
     leader: tuple[str, ...] = field(default=())  # leader-arm JointState topics (takeover detection)
+    lerobot: Preset | None = None  # the same for LeRobot datasets: feature keys in place of topics
 
     @property
     def camera_topics(self) -> list[str]:
@@ -71,7 +75,8 @@ def load_preset(name_or_path: str | Path = DEFAULT_PRESET) -> Preset:
 
 
 # -- the schema: every key a preset file may have, and what each must hold ---------------------
-PRESET_KEYS = ("name", "cameras", "state", "leader")
+PRESET_KEYS = ("name", "cameras", "state", "leader", "lerobot")
+LEROBOT_KEYS = ("cameras", "state")
 STATE_KEYS = ("topic", "names", "indices")
 _MISSING = object()
 
@@ -162,10 +167,10 @@ def _cameras(check: _Schema, value: object) -> dict[str, str]:
             for c in CAMERAS}
 
 
-def parse_preset(data: object, source: str = "<preset>") -> Preset:
+def parse_preset(data: object, source: str = "<preset>", keys: Sequence[str] = PRESET_KEYS) -> Preset:
     """Check a preset's YAML against the schema above and build the typed Preset."""
     check = _Schema(source)
-    data = check.mapping(data, "", PRESET_KEYS, "a mapping with 'cameras' and 'state'")
+    data = check.mapping(data, "", keys, "a mapping with 'cameras' and 'state'")
     cameras = _cameras(check, data.get("cameras", _MISSING))
     state_items = data.get("state", _MISSING)
     if not isinstance(state_items, list) or not state_items:
@@ -177,9 +182,13 @@ def parse_preset(data: object, source: str = "<preset>") -> Preset:
                    f"{total}" + (f" ({' + '.join(str(s.size) for s in sources)})" if len(sources) > 1 else ""),
                    as_text=True)
     name = data.get("name", _MISSING)
+    name = Path(source).stem if name is _MISSING else check.text(name, "name", "a preset name (string)")
+    lerobot = data.get("lerobot", _MISSING)
     return Preset(
-        name=Path(source).stem if name is _MISSING else check.text(name, "name", "a preset name (string)"),
+        name=name,
         cameras=cameras,
         state=sources,
         leader=check.topics(data.get("leader", _MISSING), "leader"),
+        lerobot=None if lerobot is _MISSING else replace(
+            parse_preset(lerobot, f"{source}: lerobot", LEROBOT_KEYS), name=name),
     )

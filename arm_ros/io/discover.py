@@ -7,7 +7,8 @@ ranges chain, or when their time ranges chain end to start; they are separate ba
 them chain (e.g. sim episodes that all start at the same instant). Anything in between is refused
 with the list of files found, rather than guessed. The project's sidecars beside a bag (labels,
 truth, fragment, policy data, arm label's lock), given among PATHs as a shell glob like `dir/*`
-does, are skipped: they belong to a bag, they are not one.
+does, are skipped: they belong to a bag, they are not one. A LeRobot dataset root (meta/info.json) is
+its episodes, each one unit as a bag is (io.lerobot_dataset names them).
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from arm_ros.core.errors import BagError
 from arm_ros.core.labels import SUFFIXES as LABELS_SUFFIXES
 from arm_ros.core.tasks import TaskChoice, resolve_task
 from arm_ros.core.time import NS
+from arm_ros.io.lerobot_dataset import dataset_episode_paths, dataset_fingerprint, episode_ref, episode_task, is_dataset
 from arm_ros.io.storage import COMPRESSED_SUFFIXES, STORAGE_SUFFIXES, file_span
 
 METADATA = "metadata.yaml"
@@ -43,7 +45,11 @@ def bag_name(path: Path) -> str:
 
 def bag_fingerprint(path: Path) -> list:
     """What identifies a bag's contents for caches: its resolved path and each file's name, size and mtime,
-    so an edited, re-recorded or replaced bag is never served from a stale cache entry."""
+    so an edited, re-recorded or replaced bag is never served from a stale cache entry (a dataset episode:
+    its index and its dataset's files, io.lerobot_dataset.dataset_fingerprint)."""
+    ref = episode_ref(path)
+    if ref is not None:
+        return dataset_fingerprint(ref)
     files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.is_file())
     return [str(path.resolve()), [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files]]
 
@@ -126,9 +132,13 @@ def recording_files(directory: Path) -> list[Path]:
 
 
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
-    """Expand PATHs into bags: rosbag2 directories, storage files, and folders holding either."""
+    """Expand PATHs into bags: rosbag2 directories, storage files, LeRobot datasets' episodes (a dataset root,
+    or one episode's path), and folders holding any of them."""
     found: list[Path] = []
     for p in map(Path, paths):
+        if not p.exists() and episode_ref(p) is not None:
+            found.append(p)
+            continue
         if not p.exists():
             raise BagError(f"{p}: no such file or directory")
         if p.is_file() and (p.name.endswith(SIDECAR_SUFFIXES) or p.name in SIDECAR_NAMES):
@@ -137,6 +147,8 @@ def find_bags(paths: Iterable[str | Path]) -> list[Path]:
             found.append(_file_bag(p))
         elif (p / METADATA).is_file():
             found.append(p)
+        elif is_dataset(p):
+            found.extend(dataset_episode_paths(p))
         else:
             found.extend(_folder_bags(p))
     return found
@@ -188,5 +200,8 @@ def metadata_task(bag: Path) -> str | None:
 def bag_task(bag: Path, choice: TaskChoice, known: Sequence[str], labels_task: str | None = None,
              required: bool = True) -> str | None:
     """The bag's task instruction by core.tasks' rule: `choice` (--task, --task-map), `labels_task`
-    (its labels file's), its metadata.yaml's, else the only one of `known` (the checkpoint's tasks)."""
-    return resolve_task(bag_name(bag), str(bag), choice, labels_task, lambda: metadata_task(bag), known, required)
+    (its labels file's), its metadata.yaml's (a dataset episode: its tasks in meta/episodes), else the only
+    one of `known` (the checkpoint's tasks)."""
+    ref = episode_ref(bag)
+    stored = (lambda: episode_task(ref)) if ref is not None else (lambda: metadata_task(bag))
+    return resolve_task(bag_name(bag), str(bag), choice, labels_task, stored, known, required)

@@ -22,8 +22,10 @@ import numpy as np
 from arm_ros.core.atomic import atomic_path, clean_stale_temps
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Sampling, Tick
-from arm_ros.io import EpisodeReader
 from arm_ros.io.discover import bag_fingerprint
+from arm_ros.io.episodes import open_episode
+from arm_ros.io.lerobot_dataset import DatasetEpisodeReader, episode_ref
+from arm_ros.io.reader import EpisodeReader
 from arm_ros.pipeline.encoding import StepEncoder, encode
 
 STREAM_CHUNK = 8  # steps the decode thread hands the encoder at a time (24 frames of 3 cameras)
@@ -46,7 +48,10 @@ class EpisodeSteps:
 
 
 def _cache_key(bag: Path, preset: Preset, params: dict) -> str:
-    blob = json.dumps([*bag_fingerprint(bag), asdict(preset), params], sort_keys=True, default=str)
+    """A bag's key covers the preset's topics, a dataset episode's its `lerobot:` section: what it is read by."""
+    used = preset.lerobot if episode_ref(bag) is not None else preset
+    mapping = {k: v for k, v in asdict(used).items() if k != "lerobot"} if used is not None else None
+    blob = json.dumps([*bag_fingerprint(bag), mapping, params], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -77,7 +82,7 @@ def read_steps(bag: str | Path, preset: Preset, image_size: tuple[int, int], sam
                 on_chunk(steps.images[k:k + chunk])
             return steps
     w, h = image_size
-    with EpisodeReader(bag, preset, sampling, image_size=(w, h)) as reader:
+    with open_episode(bag, preset, sampling, image_size=(w, h)) as reader:
         ticks, images, state = _collect(reader, len(CAMERAS), (h, w), on_chunk, chunk)
         frame_ns = reader.stream_stamps_ns(preset.state[0].topic)
         warnings = list(reader.warnings)
@@ -146,7 +151,7 @@ def read_encoded(bag: str | Path, preset: Preset, encoder: StepEncoder, sampling
     return steps, feats
 
 
-def _collect(reader: EpisodeReader, cameras: int, hw: tuple[int, int], on_chunk: Callable[[np.ndarray], None] | None,
+def _collect(reader: EpisodeReader | DatasetEpisodeReader, cameras: int, hw: tuple[int, int], on_chunk: Callable[[np.ndarray], None] | None,
              chunk: int) -> tuple[list[Tick], np.ndarray, np.ndarray]:
     """The reader's ticks with their images (N, cameras, H, W, 3) and states (N, 14), zeros where invalid;
     each full chunk of images (and the last, partial one) goes to `on_chunk` as soon as it is complete."""

@@ -1,0 +1,65 @@
+"""The LeRobot side of the dataset-reading tests (test/io/test_lerobot_dataset*.py, test/pipeline/
+test_lerobot_dataset_parity.py), run by a LeRobot environment's own Python (`make lerobot-env`): LeRobot's own
+writer, `LeRobotDataset.create`/`add_frame`/`save_episode`/`finalize`, makes a dataset with video cameras from
+frames the test prepared in the project's venv, which reads bags (LeRobot's environment cannot).
+
+    lerobot_video_side.py FRAMES.npz ROOT [--crf N]
+
+FRAMES.npz holds `fps`, `names` (the state's 14 names), `cameras` (feature keys), `tasks` (one per episode) and,
+per episode k, `images_k` (N, cameras, H, W, 3) uint8 and `state_k` (N, 14) float32. With --crf the RGB
+encoder is LeRobot's default but for that quality (LeRobot's default is 30). Prints one JSON object (what
+LeRobot reads back: frames, episodes, fps, codec) as its last line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import lerobot
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+REPO_ID = "arm_ros/video"
+
+
+def encoder(crf: int | None) -> dict:
+    """LeRobot's RGB encoder argument: its defaults (None), or its defaults at quality `crf` (0.6's
+    RGBEncoderConfig; older lines encode at their fixed defaults)."""
+    if crf is None:
+        return {}
+    from lerobot.configs.video import RGBEncoderConfig
+
+    return {"rgb_encoder": RGBEncoderConfig(crf=crf)}
+
+
+def make(frames: Path, root: Path, crf: int | None) -> dict:
+    z = np.load(frames)
+    fps, names, cameras = int(z["fps"]), [str(n) for n in z["names"]], [str(c) for c in z["cameras"]]
+    height, width = z["images_0"].shape[2:4]
+    features = {key: {"dtype": "video", "shape": (int(height), int(width), 3), "names": ["height", "width", "channels"]}
+                for key in cameras}
+    features["observation.state"] = {"dtype": "float32", "shape": (len(names),), "names": names}
+    features["action"] = {"dtype": "float32", "shape": (len(names),), "names": names}
+    ds = LeRobotDataset.create(REPO_ID, fps=fps, features=features, root=root, robot_type="aloha",
+                               use_videos=True, **encoder(crf))
+    for k, task in enumerate(z["tasks"]):
+        images, state = z[f"images_{k}"], z[f"state_{k}"]
+        for i in range(len(state)):
+            frame = {key: images[i, c] for c, key in enumerate(cameras)}
+            ds.add_frame({**frame, "observation.state": state[i], "action": state[i], "task": str(task)})
+        ds.save_episode()
+    ds.finalize()
+    back = LeRobotDataset(REPO_ID, root=root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    return {"lerobot": lerobot.__version__, "frames": len(back), "episodes": back.num_episodes, "fps": back.fps,
+            "codec": info["features"][cameras[0]].get("info", {}).get("video.codec")}
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser()
+    parser.add_argument("frames", type=Path)
+    parser.add_argument("root", type=Path)
+    parser.add_argument("--crf", type=int, default=None)
+    args = parser.parse_args()
+    print(json.dumps(make(args.frames, args.root, args.crf)))
