@@ -10,7 +10,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from arm_ros.cli import annotate, bags, calibrate, label, monitor, queue, sim, train
+from arm_ros.cli import annotate, bags, calibrate, export, label, monitor, queue, sim, train
 from arm_ros.core.errors import ArmError
 
 
@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="arm", description="ARM reward modelling for bimanual ALOHA robots.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every warning as it happens")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (sim, bags, train, annotate, calibrate, queue, label, monitor):
+    for group in (sim, bags, train, annotate, export, calibrate, queue, label, monitor):
         group.register(sub)
     return parser
 

@@ -196,19 +196,26 @@ class EpisodeReader:
         """Times (per stamp_source) of every good message of a stream (TickSampler.good: decoded for the
         check, a JointState is cheap); up to the damage when a file is cut. A time farther from the stream's median than the episode is
         long (a damaged stamp) is left out with a warning: a frame there would stretch the episode."""
-        times: list[int] = []
-        try:
-            for _, rec in self._timed(self.streams[key][2], stop_ns=self.end_ns + 1):
-                if self._sampler.good(key, rec, self._decode):  # a malformed one is no frame, live or offline
-                    times.append(rec.time(self.stamp_source))
-        except BagDamage as exc:
-            self._warn(("bag", "tail"), f"{exc}; using the messages before it", notice=True)
-        out = np.asarray(times, dtype=np.int64)
+        out = np.asarray([rec.time(self.stamp_source) for rec in self.good_records(key)], dtype=np.int64)
         far = np.abs(out - int(np.median(out))) > self.end_ns - self.start_ns + NS if len(out) else out.astype(bool)
         if far.any():
             self._warn((key, "far"), f"{self.path}: {self.streams[key][0]}: {int(far.sum())} message times far "
                        f"outside the episode (e.g. {seconds(int(out[far][0]))}); not used as frames", notice=True)
         return out[~far]
+
+    def good_records(self, key: str) -> Iterator[Record]:
+        """Every good message of a stream (TickSampler.good: a malformed one is no frame, live or offline),
+        undecoded, in bag order up to the episode's end or a damaged tail (warned); `message` decodes one."""
+        try:
+            for _, rec in self._timed(self.streams[key][2], stop_ns=self.end_ns + 1):
+                if self._sampler.good(key, rec, self._decode):
+                    yield rec
+        except BagDamage as exc:
+            self._warn(("bag", "tail"), f"{exc}; using the messages before it", notice=True)
+
+    def message(self, key: str, rec: Record) -> object:
+        """The decoded message of one of a stream's records (a BagError if it is not valid CDR)."""
+        return self._decode(key, rec)
 
     def first_tick_ns(self) -> int:
         """Ticks start at the first instant at which every stream has a message that counts: the latest
