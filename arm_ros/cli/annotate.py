@@ -28,9 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm annotate fragments/ --fragment --stats-from out/demos --out out/fragments   # on the demos' scale
   arm annotate demos/ --mode causal --out out/causal        # exactly what the live node would publish
   arm annotate mixed/ --task-map tasks.yaml --out out/mixed  # each bag scored as its own task
+  arm annotate my_lerobot_dataset/ --preset lerobot_aloha --into-dataset --out out/ds  # RA-BC's input in it
   arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo
   arm annotate /shared/fleet/ --ray auto --out /shared/annotations   # on a Ray cluster (arm_ros[ray])""")
-    an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
+    an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, LeRobot v3 dataset roots (their episodes), or folders of them")
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
     an.add_argument("--mode", choices=annotation.MODES, default=annotation.MODES[0],
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")
@@ -52,6 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="a LeRobot dataset, its meta/episodes parquet (or episodes.jsonl), or a CSV with a length "
                          "column: refuse unless its fps (meta/info.json) is --fps and every episode has the "
                          "annotation's frame count and index range (dataset_from_index/dataset_to_index)")
+    an.add_argument("--into-dataset", action="store_true",
+                    help="the PATHs being one LeRobot dataset: also write sarm_progress.parquet into its root, on its "
+                         "frames and global index, where lerobot-train looks for it (the one write into an input)")
     an.add_argument("--stats-from", type=Path, default=None, metavar="DIR",
                     help="weigh on the statistics (L_mean, mu, sigma) of an earlier annotation's awbc_stats.json")
     an.add_argument("--emit-labels", action="store_true",
@@ -86,7 +90,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     opts = AnnotateOptions(mode=args.mode, scoring=progress.ScorerSettings(args.progress_mode), weights=weights,
                            fragment=args.fragment,
                            emit_labels=args.label_confidence if args.emit_labels else None,
-                           plots=not args.no_plots, mcap=not args.no_mcap, tasks=choice)
+                           plots=not args.no_plots, mcap=not args.no_mcap, tasks=choice,
+                           into_dataset=args.into_dataset)
     annotations, failures = annotate(args.paths, args.out, engine, preset, opts, sampling=sampling,
                                      cache_dir=args.cache, runner=_ray_runner(args))
     if annotations:

@@ -57,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_inspect(args: argparse.Namespace) -> int:
     from arm_ros.core.presets import load_preset
     from arm_ros.core.time import NS
-    from arm_ros.io import EpisodeReader, find_bags
+    from arm_ros.io import find_bags
+    from arm_ros.io.episodes import open_episode
     from arm_ros.io.reader import notice_log
 
     preset = load_preset(args.preset)
@@ -69,7 +70,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     failed = 0
     for bag in bags:
         try:
-            with EpisodeReader(bag, preset, sampling_from(args, 1.0)) as reader:
+            with open_episode(bag, preset, sampling_from(args, 1.0)) as reader:
                 print(f"{bag}  ({(reader.end_ns - reader.start_ns) / NS:.1f} s, preset {preset.name})")
                 for key, (topic, msgtype, conns) in reader.streams.items():
                     print(f"  {key:28} {topic}  [{msgtype.split('/')[-1]}, {sum(c.msgcount for c in conns)} msgs]")

@@ -44,6 +44,7 @@ from arm_ros.core.errors import ArmError, BagError
 from arm_ros.core.presets import CAMERAS, Preset
 from arm_ros.core.sampling import Record, Sampling, Tick, TickSampler, tick_times
 from arm_ros.core.time import NS, seconds
+from arm_ros.io.salvage import Conn
 from arm_ros.io.writer import image_msg, joint_state_msg
 
 EPISODES_SUFFIX = ".episodes"  # <root>.episodes/: the folder, beside the dataset, that its episodes' paths name
@@ -54,8 +55,10 @@ _NAME = re.compile(r"(?P<root>.+)_episode_(?P<index>\d{6,})")
 
 
 def is_dataset(path: Path) -> bool:
-    """Whether `path` is a LeRobot dataset root (a folder with meta/info.json)."""
-    return path.is_dir() and (path / "meta" / "info.json").is_file()
+    """Whether `path` is a LeRobot dataset root: a folder with meta/info.json, or with meta/episodes/ (whose
+    missing info.json is then reported when it is read)."""
+    meta = path / "meta"
+    return path.is_dir() and ((meta / "info.json").is_file() or (meta / "episodes").is_dir())
 
 
 def episode_path(root: Path, index: int) -> Path:
@@ -155,6 +158,8 @@ def load_dataset(root: Path) -> Dataset:
 @functools.lru_cache(maxsize=8)
 def _load(root: Path, stamp: tuple) -> Dataset:
     info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise BagError(f"{info_path}: missing; a LeRobot dataset's meta/ holds it (fps, features, file layout)")
     try:
         info = json.loads(info_path.read_text())
         version, fps, features = str(info["codebase_version"]), float(info["fps"]), info["features"]
@@ -279,9 +284,21 @@ class DatasetEpisodeReader:
         except BaseException:
             self.close()
             raise
-        self.streams = {**{cam: self.keys.cameras[cam] for cam in CAMERAS}, **{s.topic: s.topic for s in self.keys.state}}
-        self._sampler = TickSampler(self.keys, self.streams, self.sampling, image_size=image_size,
+        self.streams = self._streams()
+        self._sampler = TickSampler(self.keys, {k: v[0] for k, v in self.streams.items()}, self.sampling,
+                                    image_size=image_size,
                                     source=str(self.path), warn=self._warn)
+
+    def _streams(self) -> dict[str, tuple[str, str, list[Conn]]]:
+        """stream key -> (feature key, what it holds, one Conn counting its frames), as EpisodeReader.streams."""
+        n, out = len(self.times_ns), {}
+        for cam in CAMERAS:
+            key = self.keys.cameras[cam]
+            kind = f"video {self._videos[cam].codec}" if cam in self._videos else "image"
+            out[cam] = (key, kind, [Conn(len(out), key, kind, n)])
+        for src in self.keys.state:
+            out[src.topic] = (src.topic, "float32 vector", [Conn(len(out), src.topic, "float32 vector", n)])
+        return out
 
     @property
     def frames_decoded(self) -> int:

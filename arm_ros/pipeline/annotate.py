@@ -16,6 +16,10 @@ on start, so a run killed at any moment and run again writes what an uninterrupt
     <episode>.png, summary.png
     labels/<episode>.labels.json  pseudo-labels (with emit_labels)
 
+With `into_dataset`, the inputs being the episodes of one LeRobot dataset, `sarm_progress.parquet` is also
+written into the dataset's root (atomically: the one write into an input), where `lerobot-train` looks for
+it, on the dataset's own frames and indexed by its own global `index` (`write_into_dataset`).
+
 The result type and its ArmReward stream live in `pipeline.annotation`, the weights in `pipeline.weights`;
 `annotate_episodes` is the one function that turns steps and features into annotations.
 """
@@ -43,6 +47,7 @@ from arm_ros.core.time import NS
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.io.discover import bag_name, bag_task, find_bags
 from arm_ros.io.fragments import fragment_start
+from arm_ros.io.lerobot_dataset import episode_ref, load_dataset
 from arm_ros.io.plots import episode_plot, summary_plot
 from arm_ros.io.tables import write_table
 from arm_ros.pipeline.annotation import MODES, EpisodeAnnotation, write_reward_mcap
@@ -50,7 +55,7 @@ from arm_ros.pipeline.cache import EpisodeSteps, clean_cache, read_encoded, step
 from arm_ros.pipeline.engine import Engine, window_starts
 from arm_ros.core.progress import ScorerSettings
 from arm_ros.pipeline.scorer import CausalScorer
-from arm_ros.pipeline.weights import FrameSource, WeightOptions, write_frame_outputs
+from arm_ros.pipeline.weights import SARM_SCHEMA, FrameSource, WeightOptions, episode_frames, write_frame_outputs
 
 log = logging.getLogger("arm_ros.annotate")
 
@@ -71,6 +76,7 @@ class AnnotateOptions:
     plots: bool = True
     mcap: bool = True
     batch_bags: int = 8  # bags per MIMO forward batch
+    into_dataset: bool = False  # also write sarm_progress.parquet into the (one) LeRobot dataset annotated
 
 
 @dataclass(frozen=True)
@@ -251,6 +257,7 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     names = [bag_name(b) for b in bags]
     if len(set(names)) != len(names):
         raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
+    dataset = _target_dataset(bags) if opts.into_dataset else None
     clean_stale_temps(out, parts, out / "labels")  # a killed run's temporaries, never a live run's
     clean_cache(cache_dir)
     failures: dict[str, str] = {}
@@ -271,12 +278,57 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     bar.close()
     annotations = [done[n] for n in names if n in done]
     if annotations:
-        sources = {name: FrameSource(str(bag), preset.state[0].topic, sampling.stamp_source)
-                   for bag, name in zip(bags, names)}
+        sources = {name: _frame_source(bag, preset, sampling) for bag, name in zip(bags, names)}
         write_outputs(annotations, out, engine, opts, sources)
+        if dataset is not None and failures:
+            log.error("%s: sarm_progress.parquet not written into the dataset: %d of its episodes failed",
+                      dataset, len(failures))
+        elif dataset is not None:
+            write_into_dataset(dataset, annotations, [episode_ref(b).index for b in bags], engine)
         if not failures:
             shutil.rmtree(parts, ignore_errors=True)  # all done: nothing to resume (kept for a rerun otherwise)
     return annotations, failures
+
+
+def _frame_source(bag: Path, preset: Preset, sampling: Sampling) -> FrameSource:
+    """Where a bag's frames come from: its first state topic's messages; a dataset episode's: its own frames."""
+    if episode_ref(bag) is not None:
+        return FrameSource(str(bag), preset.lerobot.state[0].topic, "timestamp")
+    return FrameSource(str(bag), preset.state[0].topic, sampling.stamp_source)
+
+
+def _target_dataset(bags: Sequence[Path]) -> Path:
+    """The one LeRobot dataset whose episodes `bags` are (--into-dataset writes into it), else an ArmError."""
+    refs = [episode_ref(b) for b in bags]
+    roots = {r.root for r in refs if r is not None}
+    if None in refs or len(roots) != 1:
+        others = [str(b) for b, r in zip(bags, refs) if r is None][:3]
+        raise ArmError("--into-dataset writes into one LeRobot dataset, but the inputs are "
+                       + (f"not all its episodes (bags: {', '.join(others)})" if others else
+                          f"episodes of {len(roots)} datasets ({', '.join(map(str, sorted(roots)))})"))
+    return roots.pop()
+
+
+def write_into_dataset(root: Path, annotations: Sequence[EpisodeAnnotation], episode_index: Sequence[int],
+                       engine: Engine) -> Path:
+    """`root`/sarm_progress.parquet (LeRobot's RA-BC input) on the dataset's own frames: each frame's
+    progress, `index` the dataset's global index (dataset_from_index + frame_index), `episode_index` its
+    own; atomic, and the only file written into the dataset."""
+    ds = load_dataset(root)
+    columns: dict[str, list] = {name: [] for name in SARM_SCHEMA.names}
+    for a, k in zip(annotations, episode_index):
+        frames, ep = episode_frames(a, None), ds.episode(k)
+        if len(frames) != int(ep["length"]):
+            raise ArmError(f"{root}: episode {k} has {ep['length']} frames but {a.episode} was annotated on "
+                           f"{len(frames)}")
+        start = int(ep.get("dataset_from_index", sum(int(ds.episode(j)["length"]) for j in range(k))))
+        columns["index"] += range(start, start + len(frames))
+        columns["episode_index"] += [k] * len(frames)
+        columns["frame_index"] += range(len(frames))
+        columns["progress_sparse"] += frames.progress.tolist()
+        columns["progress_dense"] += frames.progress.tolist()
+    metadata = {"reward_model_path": engine.model_path, "model_id": engine.model_id, "fps": format(ds.fps, "g")}
+    return write_table(root / "sarm_progress.parquet", columns, SARM_SCHEMA.with_metadata(metadata))
 
 
 def _logging_above(bar: tqdm, results: Iterable) -> Iterator:

@@ -3,11 +3,12 @@ test_lerobot_dataset_parity.py), run by a LeRobot environment's own Python (`mak
 writer, `LeRobotDataset.create`/`add_frame`/`save_episode`/`finalize`, makes a dataset with video cameras from
 frames the test prepared in the project's venv, which reads bags (LeRobot's environment cannot).
 
-    lerobot_video_side.py FRAMES.npz ROOT [--crf N]
+    lerobot_video_side.py FRAMES.npz ROOT [--crf N] [--vcodec C --pix-fmt F]
 
 FRAMES.npz holds `fps`, `names` (the state's 14 names), `cameras` (feature keys), `tasks` (one per episode) and,
-per episode k, `images_k` (N, cameras, H, W, 3) uint8 and `state_k` (N, 14) float32. With --crf the RGB
-encoder is LeRobot's default but for that quality (LeRobot's default is 30). Prints one JSON object (what
+per episode k, `images_k` (N, cameras, H, W, 3) uint8 and `state_k` (N, 14) float32. With --crf (and
+--vcodec, --pix-fmt) the RGB encoder is LeRobot's default but for those (its defaults: libsvtav1, yuv420p,
+crf 30). Prints one JSON object (what
 LeRobot reads back: frames, episodes, fps, codec) as its last line.
 """
 from __future__ import annotations
@@ -23,17 +24,17 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 REPO_ID = "arm_ros/video"
 
 
-def encoder(crf: int | None) -> dict:
-    """LeRobot's RGB encoder argument: its defaults (None), or its defaults at quality `crf` (0.6's
-    RGBEncoderConfig; older lines encode at their fixed defaults)."""
-    if crf is None:
+def encoder(settings: dict) -> dict:
+    """LeRobot's RGB encoder argument: its defaults (no settings), or its defaults but for `settings`
+    (0.6's RGBEncoderConfig fields)."""
+    if not settings:
         return {}
     from lerobot.configs.video import RGBEncoderConfig
 
-    return {"rgb_encoder": RGBEncoderConfig(crf=crf)}
+    return {"rgb_encoder": RGBEncoderConfig(**settings)}
 
 
-def make(frames: Path, root: Path, crf: int | None) -> dict:
+def make(frames: Path, root: Path, settings: dict) -> dict:
     z = np.load(frames)
     fps, names, cameras = int(z["fps"]), [str(n) for n in z["names"]], [str(c) for c in z["cameras"]]
     height, width = z["images_0"].shape[2:4]
@@ -42,7 +43,7 @@ def make(frames: Path, root: Path, crf: int | None) -> dict:
     features["observation.state"] = {"dtype": "float32", "shape": (len(names),), "names": names}
     features["action"] = {"dtype": "float32", "shape": (len(names),), "names": names}
     ds = LeRobotDataset.create(REPO_ID, fps=fps, features=features, root=root, robot_type="aloha",
-                               use_videos=True, **encoder(crf))
+                               use_videos=True, **encoder(settings))
     for k, task in enumerate(z["tasks"]):
         images, state = z[f"images_{k}"], z[f"state_{k}"]
         for i in range(len(state)):
@@ -61,5 +62,8 @@ if __name__ == "__main__":
     parser.add_argument("frames", type=Path)
     parser.add_argument("root", type=Path)
     parser.add_argument("--crf", type=int, default=None)
+    parser.add_argument("--vcodec", default=None)
+    parser.add_argument("--pix-fmt", default=None)
     args = parser.parse_args()
-    print(json.dumps(make(args.frames, args.root, args.crf)))
+    settings = {k: v for k, v in (("crf", args.crf), ("vcodec", args.vcodec), ("pix_fmt", args.pix_fmt)) if v is not None}
+    print(json.dumps(make(args.frames, args.root, settings)))
