@@ -1,17 +1,17 @@
-"""LeRobot's ACT trained on ARM's weights through `weighted_sampler`: ACT's forward has no per-sample loss
-(`reduction="none"`), so LeRobot's weighted-loss path raises TypeError for it; drawing frames with
-probability proportional to their weight gives the same expected gradient with LeRobot's own dataset,
-policy, processors and optimizer preset, unchanged. Runs in a LeRobot environment (`make lerobot-env`),
-with arm_ros imported from this checkout:
+"""LeRobot's ACT trained on ARM's weights through `weighted_sampler`, on a dataset `arm export lerobot` wrote:
+ACT's forward has no per-sample loss (`reduction="none"`), so LeRobot's weighted-loss path raises TypeError
+for it; drawing frames with probability proportional to their weight gives the same expected gradient with
+LeRobot's own dataset, policy, processors and optimizer preset, unchanged. Runs in a LeRobot environment
+(`make lerobot-env`), with arm_ros imported from this checkout:
 
-    ~/.cache/arm_ros/lerobot/0.6.1/bin/python bench/lerobot_weighted_act.py --dataset ROOT \\
-        --weights out/awbc_weights.parquet --steps 200 [--frames FRAMES_DIR] [--uniform]
+    .venv/bin/arm export lerobot bags/ --preset trossen_aloha --fps 30 --size 64x48 --cameras high \\
+        --model models/arm_sim_cnn --horizon 32 --out /tmp/act_ds
+    ~/.cache/arm_ros/lerobot/0.6.1/bin/python bench/lerobot_weighted_act.py --dataset /tmp/act_ds \\
+        --steps 200 --batch-size 4 [--uniform]
 
-ROOT is a LeRobot dataset whose global `index` is the annotation's (`arm annotate --fps F
---dataset-episodes ROOT` checks it). With `--frames`, ROOT is first written by LeRobot's own
-`LeRobotDataset.create/add_frame/save_episode` from the per-episode .npz files that
-bench/lerobot_frames.py cut from bags. Prints a table: steps, seconds per step, loss at the start and
-end, the share of drawn frames whose weight is zero (0 with the sampler) and the mean weight drawn.
+The weights are the export's annotation (ROOT/arm_annotation/awbc_weights.parquet, indexed by the dataset's
+own `index`; --weights for another). Prints a table: steps, seconds per step, loss at the start and end,
+the share of drawn frames whose weight is zero (0 with the sampler) and the mean weight drawn.
 """
 from __future__ import annotations
 
@@ -40,27 +40,7 @@ except ImportError:
     from lerobot.datasets.utils import dataset_to_policy_features
 
 REPO_ID = "arm_ros/weighted_act"
-
-
-def write_dataset(root: Path, frames: Path, fps: int) -> None:
-    """A LeRobot dataset from bench/lerobot_frames.py's episode files, by LeRobot's own writer."""
-    files = sorted(frames.glob("*.npz"))
-    first = np.load(files[0])
-    cams = [k for k in first.files if k.startswith("observation.images.")]
-    features = {"observation.state": {"dtype": "float32", "shape": first["observation.state"].shape[1:],
-                                      "names": None},
-                "action": {"dtype": "float32", "shape": first["action"].shape[1:], "names": None},
-                **{c: {"dtype": "image", "shape": first[c].shape[1:], "names": ["height", "width", "channels"]}
-                   for c in cams}}
-    ds = LeRobotDataset.create(REPO_ID, fps=fps, features=features, root=root, use_videos=False)
-    for f in files:
-        ep = np.load(f)
-        for k in range(len(ep["action"])):
-            ds.add_frame({**{key: ep[key][k] for key in ("observation.state", "action", *cams)},
-                          "task": str(ep["task"])})
-        ds.save_episode()
-    if hasattr(ds, "finalize"):
-        ds.finalize()
+ANNOTATION_DIR = "arm_annotation"  # pipeline.export's (not imported: it reads bags, which this environment cannot)
 
 
 def make_policy(root: Path, chunk: int, device: torch.device):
@@ -82,7 +62,7 @@ def train(args: argparse.Namespace) -> dict:
     device = torch.device(args.device)
     policy, pre, cfg, delta = make_policy(args.dataset, args.chunk, device)
     dataset = LeRobotDataset(REPO_ID, root=args.dataset, delta_timestamps=delta)
-    weights = FrameWeights(args.weights)
+    weights = FrameWeights(args.weights or args.dataset / ANNOTATION_DIR / "awbc_weights.parquet")
     draws = args.steps * args.batch_size
     sampler = (torch.utils.data.RandomSampler(dataset, replacement=True, num_samples=draws) if args.uniform
                else weighted_sampler(weights, dataset, num_samples=draws))
@@ -107,10 +87,9 @@ def train(args: argparse.Namespace) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", type=Path, required=True, help="LeRobot dataset root")
-    parser.add_argument("--weights", type=Path, required=True, help="arm annotate's awbc_weights.parquet")
-    parser.add_argument("--frames", type=Path, help="write --dataset first from these episode .npz files")
-    parser.add_argument("--fps", type=int, default=30, help="the dataset's rate (with --frames)")
+    parser.add_argument("--dataset", type=Path, required=True, help="the root `arm export lerobot --model` wrote")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="awbc_weights.parquet (default: the export's, ROOT/arm_annotation/)")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--chunk", type=int, default=32, help="ACT's chunk_size (the annotation's --horizon)")
@@ -118,10 +97,6 @@ def main() -> None:
     parser.add_argument("--uniform", action="store_true", help="the baseline: frames drawn uniformly")
     args = parser.parse_args()
     torch.manual_seed(0)
-    if args.frames is not None:
-        started = time.perf_counter()
-        write_dataset(args.dataset, args.frames, args.fps)
-        print(f"dataset written by LeRobot {lerobot.__version__} in {time.perf_counter() - started:.1f} s")
     r = train(args)
     print(f"LeRobot {lerobot.__version__}, ACT, {r['frames']} frames, batch {args.batch_size}, {args.device}")
     print("| route | steps | s/step | loss (first 10%) | loss (last 10%) | zero-weight share | mean weight drawn |")

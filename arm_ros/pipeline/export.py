@@ -66,6 +66,9 @@ class ExportOptions:
         if not self.fps > 0 or self.fps != int(self.fps):
             raise ArmError(f"--fps must be a positive whole number (LeRobot's info.json fps is an integer), "
                            f"got {self.fps:g}")
+        if self.size is not None and self.video != "none" and (self.size[0] % 2 or self.size[1] % 2):
+            raise ArmError(f"--size {self.size[0]}x{self.size[1]}: {self.video} video (yuv420p) needs an even width "
+                           "and height; choose another --size or --video none")
         unknown = [c for c in self.cameras if c not in CAMERAS]
         if unknown or not self.cameras:
             raise ArmError(f"--cameras: unknown {', '.join(unknown) or 'nothing'}; known: {', '.join(CAMERAS)}")
@@ -90,13 +93,17 @@ class ExportedEpisode:
     task: str
 
 
-def feature_key(camera: str) -> str:
-    """The LeRobot feature of an ARM camera (ALOHA's names: observation.images.cam_high, ...)."""
-    return f"observation.images.cam_{camera}"
+def feature_key(preset: Preset, camera: str) -> str:
+    """The LeRobot feature of an ARM camera: the preset's `lerobot:` key, else ALOHA's name
+    (observation.images.cam_high, ...), which io.lerobot_dataset reads back with preset lerobot_aloha."""
+    return preset.lerobot.cameras[camera] if preset.lerobot else f"observation.images.cam_{camera}"
 
 
 def state_names(preset: Preset) -> list[str]:
-    """The 14 state (and action) names: the joints of each arm, `left_`/`right_` in front."""
+    """The 14 state (and action) names: the preset's `lerobot:` state names when it has one list of them,
+    else each arm's joints with `left_`/`right_` in front (lerobot_aloha's names for trossen_aloha's joints)."""
+    if preset.lerobot and len(preset.lerobot.state) == 1 and preset.lerobot.state[0].names:
+        return list(preset.lerobot.state[0].names)
     sides = ("left", "right") if len(preset.state) == 2 else [f"arm{k}" for k in range(len(preset.state))]
     return [f"{side}_{name}" for side, src in zip(sides, preset.state)
             for name in (src.names or [f"joint{i}" for i in src.indices])]
@@ -175,7 +182,7 @@ def export_episode(writer: LeRobotWriter, bag: Path, preset: Preset, sampling: S
     frame_ns = episode_frames(bag, preset, sampling, opts.fps)
     with EpisodeReader(bag, preset, sampling) as reader:
         state = arm_values(reader, preset, frame_ns)
-        images = {feature_key(cam): picked(reader, cam, frame_ns, lambda m: decode_image(m, opts.size))
+        images = {feature_key(preset, cam): picked(reader, cam, frame_ns, lambda m: decode_image(m, opts.size))
                   for cam in opts.cameras}
         if leaders is not None:
             with EpisodeReader(bag, leaders, sampling) as leader_reader:
@@ -210,7 +217,7 @@ def export_lerobot(paths: Sequence[str | Path], out: str | Path, preset: Preset,
     episodes = []
     with atomic_path(out, directory=True) as root:
         root.mkdir()
-        writer = LeRobotWriter(root, int(opts.fps), state_names(preset), [feature_key(c) for c in opts.cameras],
+        writer = LeRobotWriter(root, int(opts.fps), state_names(preset), [feature_key(preset, c) for c in opts.cameras],
                                opts.video, opts.robot_type or preset.name)
         for bag, name, task in tqdm(list(zip(bags, names, tasks)), desc="exporting", unit="episode"):
             start = sum(e.frames for e in episodes)
