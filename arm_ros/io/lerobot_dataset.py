@@ -310,7 +310,8 @@ class DatasetEpisodeReader:
         ds, preset = self.dataset, self.preset.name
         ep = ds.episode(self.index)
         self.state_features = {s.topic: ds.feature(s.topic, "state", preset) for s in self.keys.state}
-        image_keys = [k for k in self.keys.cameras.values() if ds.feature(k, "camera", preset).get("dtype") == "image"]
+        image_keys = [key for cam, key in self.keys.cameras.items()
+                      if ds.feature(key, f"camera {cam}", preset).get("dtype") == "image"]
         path = ds.data_file(self.index)
         if not path.is_file():
             raise BagError(f"{path}: data file missing (episode {self.index})")

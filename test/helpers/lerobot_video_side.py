@@ -3,13 +3,14 @@ test_lerobot_dataset_parity.py), run by a LeRobot environment's own Python (`mak
 writer, `LeRobotDataset.create`/`add_frame`/`save_episode`/`finalize`, makes a dataset with video cameras from
 frames the test prepared in the project's venv, which reads bags (LeRobot's environment cannot).
 
-    lerobot_video_side.py FRAMES.npz ROOT [--crf N] [--vcodec C --pix-fmt F]
+    lerobot_video_side.py FRAMES.npz '{"ROOT": {ENCODER SETTINGS}, ...}'
 
 FRAMES.npz holds `fps`, `names` (the state's 14 names), `cameras` (feature keys), `tasks` (one per episode) and,
-per episode k, `images_k` (N, cameras, H, W, 3) uint8 and `state_k` (N, 14) float32. With --crf (and
---vcodec, --pix-fmt) the RGB encoder is LeRobot's default but for those (its defaults: libsvtav1, yuv420p,
-crf 30). Prints one JSON object (what
-LeRobot reads back: frames, episodes, fps, codec) as its last line.
+per episode k, `images_k` (N, cameras, H, W, 3) uint8 and `state_k` (N, 14) float32. Each ROOT gets a dataset of
+them (one process for all: LeRobot's import is slow), its RGB encoder LeRobot's default but for the settings
+given (RGBEncoderConfig fields, e.g. {"vcodec": "h264", "pix_fmt": "yuv444p", "crf": 0}; its defaults are
+libsvtav1, yuv420p, crf 30). Prints one JSON object, per ROOT what LeRobot reads back (frames, episodes, fps,
+codec), as its last line.
 """
 from __future__ import annotations
 
@@ -60,10 +61,6 @@ def make(frames: Path, root: Path, settings: dict) -> dict:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("frames", type=Path)
-    parser.add_argument("root", type=Path)
-    parser.add_argument("--crf", type=int, default=None)
-    parser.add_argument("--vcodec", default=None)
-    parser.add_argument("--pix-fmt", default=None)
+    parser.add_argument("roots", type=json.loads)
     args = parser.parse_args()
-    settings = {k: v for k, v in (("crf", args.crf), ("vcodec", args.vcodec), ("pix_fmt", args.pix_fmt)) if v is not None}
-    print(json.dumps(make(args.frames, args.root, settings)))
+    print(json.dumps({root: make(args.frames, Path(root), settings) for root, settings in args.roots.items()}))
