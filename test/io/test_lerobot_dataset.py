@@ -10,9 +10,9 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-import av
 import numpy as np
 import pytest
+from helpers.video import minimum_decodes
 
 from arm_ros.core.errors import BagError
 from arm_ros.core.presets import CAMERAS, StateSource, load_preset
@@ -31,22 +31,6 @@ PRESET = load_preset("lerobot_aloha")
 
 def grey(frame: int, camera: int) -> int:
     return (5 * frame + 10 + 60 * camera) % 256
-
-
-def minimum_decodes(video: Path, offset_s: float, times_s: list[float]) -> int:
-    """The fewest frames a decoder must produce to reach each of these frames: from the keyframe at or
-    before it up to it (read from the packets' keyframe flags, nothing decoded)."""
-    with av.open(str(video)) as container:
-        stream = container.streams.video[0]
-        packets = sorted((p.pts, p.is_keyframe) for p in container.demux(stream) if p.pts is not None)
-        time_base = float(stream.time_base)
-    pts = np.array([p for p, _ in packets]) * time_base
-    total = 0
-    for t in times_s:
-        i = int(np.argmin(np.abs(pts - (offset_s + t))))
-        key = max(k for k in range(i + 1) if packets[k][1])
-        total += i - key + 1
-    return total
 
 
 def test_a_dataset_root_is_its_episodes_with_their_tasks():
