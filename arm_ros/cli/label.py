@@ -5,6 +5,7 @@ import argparse
 import logging
 import secrets
 import signal
+from pathlib import Path
 
 from arm_ros.cli.common import (
     add_cache_args,
@@ -78,6 +79,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     sock = listen(args.host, args.port)  # before decoding: a busy port fails at once
     bags = find_bags(args.paths)
     folders = {labels_dest(b).parent for b in bags}
+    _make_sidecar_folders(folders)
     locks = lock_folders(folders, url(sock, args.host, None))  # also before decoding
     clean_stale_temps(*folders)  # a killed run's half-written labels; ours to remove now that we hold the folders
     clean_cache(args.cache)
@@ -99,6 +101,16 @@ def cmd_label(args: argparse.Namespace) -> int:
         for lock in locks:
             lock.release()
     return 0
+
+
+def _make_sidecar_folders(folders: set[Path]) -> None:
+    """Create the folders labels go to that do not exist yet: a LeRobot dataset's `<root>.episodes/`,
+    beside it (io.lerobot_dataset); a bag's labels go beside the bag, in a folder that exists."""
+    for folder in sorted(folders):
+        try:
+            folder.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise ArmError(f"{folder}: cannot create the folder for the labels ({exc.strerror})") from None
 
 
 def _exit(signum: int, frame: object) -> None:
