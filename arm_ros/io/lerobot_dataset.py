@@ -276,6 +276,7 @@ class DatasetEpisodeReader:
         self._warned: set[tuple[str, str]] = set()
         self._decoded = [0]
         self.frames_picked = 0
+        self.state_names: dict[str, list[str]] = {}  # state feature -> its names (positions where it has none)
         self._videos: dict[str, _Video] = {}
         self._memo: dict[str, tuple[int, np.ndarray]] = {}
         try:
@@ -340,7 +341,7 @@ class DatasetEpisodeReader:
         if missing or (source.indices and max(source.indices) >= values.shape[1]) or len(names) != values.shape[1]:
             raise BagError(f"{self.dataset.info_path}: {key} has names {names}, preset {self.preset.name!r} needs "
                            + (f"joints {missing}" if missing else f"{max(source.indices, default=0) + 1} values"))
-        self.state_names = {**getattr(self, "state_names", {}), key: names}
+        self.state_names[key] = names
         return values
 
     def _open_cameras(self) -> None:
