@@ -31,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm annotate my_lerobot_dataset/ --preset lerobot_aloha --into-dataset --out out/ds  # RA-BC's input in it
   arm annotate unlabelled/ --emit-labels --label-confidence 0.9 --out out/pseudo
   arm annotate /shared/fleet/ --ray auto --out /shared/annotations   # on a Ray cluster (arm_ros[ray])""")
-    an.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, LeRobot v3 dataset roots (their episodes), or folders of them")
+    an.add_argument("paths", nargs="+", metavar="PATH",
+                    help="bag directories, .mcap files, LeRobot v3 dataset roots (their episodes), or folders of them")
     an.add_argument("--out", type=Path, default=Path("annotations"), help="output folder (default: annotations)")
     an.add_argument("--mode", choices=annotation.MODES, default=annotation.MODES[0],
                     help="paper's parallel MIMO windows, or the live node's causal sliding window (default: mimo)")

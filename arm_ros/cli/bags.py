@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm inspect bags/
   arm inspect run1.mcap --preset agilex --max-age 0.3
   arm inspect my_bags/ --preset ./my_robot.yaml --stamp-source receive""")
-    ins.add_argument("paths", nargs="+", metavar="PATH", help="bag directories, .mcap files, or folders of them")
+    ins.add_argument("paths", nargs="+", metavar="PATH",
+                     help="bag directories, .mcap files, LeRobot v3 dataset roots, or folders of them")
     add_sampling_args(ins, rate_default=1.0)
     ins.set_defaults(handler=cmd_inspect)
 

@@ -37,7 +37,8 @@ u undoes, n / p next / previous episode. Labels autosave to <bag>.labels.json be
 With --model the episodes come in `arm queue`'s order (most informative first) and each opens at its
 most uncertain interval.
 One arm label per folder of bags: a second one over the same folder stops with the first one's pid.""")
-    lb.add_argument("paths", nargs="+", metavar="BAG", help="bag directories, .mcap files, or folders of them")
+    lb.add_argument("paths", nargs="+", metavar="BAG",
+                    help="bag directories, .mcap files, LeRobot v3 dataset roots, or folders of them")
     lb.add_argument("--model", default=None,
                     help="prefill the model's predictions as suggestions (default: none; frames at --image-size)")
     lb.add_argument("--sure", type=float, default=0.9, metavar="P",

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
   arm train demos/ --recipe paper --encoder clip --clip-path ~/weights/clip-vit-base-patch32 --out models/arm_clip
   arm train data/sim_train --val data/sim_eval --out /tmp/m --epochs 2 --device cuda
   arm train data/transfer data/insertion --task-map tasks.yaml --out models/two_tasks   # one model, two tasks""")
-    tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags or folders of them")
+    tr.add_argument("paths", nargs="+", metavar="PATH", help="training bags, LeRobot v3 dataset roots, or folders of them")
     add_label_args(tr)
     tr.add_argument("--pseudo-weight", type=float, default=LabelOptions.pseudo_weight,
                     help=f"loss weight of pseudo-labelled episodes against a person's (default: "
@@ -113,7 +113,7 @@ def register_eval(sub: argparse._SubParsersAction) -> None:
   arm eval data/sim_eval --preset trossen_aloha
   arm eval data/sim_eval --model models/my_arm --baseline models/my_stage --json eval.json
   arm eval held_out/ --model models/two_tasks --task-map tasks.yaml     # per task and overall""")
-    ev.add_argument("paths", nargs="+", metavar="PATH", help="held-out bags with ground truth beside them")
+    ev.add_argument("paths", nargs="+", metavar="PATH", help="held-out bags (or LeRobot dataset roots) with ground truth beside them")
     add_label_args(ev)
     ev.add_argument("--baseline", default=None, help="a stage-baseline checkpoint to evaluate side by side")
     ev.add_argument("--json", type=Path, default=None, help="also write the metrics here")

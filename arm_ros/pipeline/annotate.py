@@ -306,7 +306,12 @@ def _target_dataset(bags: Sequence[Path]) -> Path:
         raise ArmError("--into-dataset writes into one LeRobot dataset, but the inputs are "
                        + (f"not all its episodes (bags: {', '.join(others)})" if others else
                           f"episodes of {len(roots)} datasets ({', '.join(map(str, sorted(roots)))})"))
-    return roots.pop()
+    root = roots.pop()
+    have, every = {r.index for r in refs}, set(load_dataset(root).episodes)
+    if have != every:  # a table of some episodes would replace the whole dataset's
+        raise ArmError(f"{root}: --into-dataset writes the progress of all its {len(every)} episodes; "
+                       f"{len(every - have)} are not among the inputs (give the dataset's root)")
+    return root
 
 
 def write_into_dataset(root: Path, annotations: Sequence[EpisodeAnnotation], episode_index: Sequence[int],

@@ -63,3 +63,13 @@ def test_labels_of_dataset_episodes_go_beside_the_dataset_not_into_it(tmp_path):
     dest.write_text('{"task": "labelled task"}')
     assert labels_task(episode) == "labelled task"  # found where arm label writes it, above the dataset's own
     assert find_bags([root])[2] == episode  # the sidecar folder is no dataset and no bag
+
+
+def test_into_dataset_refuses_some_episodes_only(tmp_path, capsys):
+    from arm_ros.io.discover import find_bags
+
+    root = shutil.copytree(TINY, tmp_path / "ds")
+    assert annotate(find_bags([root])[1], tmp_path / "out", tmp_path / "cache", "--into-dataset") == 2
+    assert "--into-dataset writes the progress of all its 3 episodes; 2 are not among the inputs" in \
+        capsys.readouterr().err
+    assert not (root / "sarm_progress.parquet").exists()
