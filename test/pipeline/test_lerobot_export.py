@@ -18,6 +18,7 @@ from arm_ros.core.images import decode_image
 from arm_ros.core.resources import resolve_model
 from arm_ros.core.time import stamp_ns
 from arm_ros.io.reader import Reader
+from arm_ros.io.writer import BagWriter
 from arm_ros.io.typestore import typestore
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
@@ -64,11 +65,11 @@ def messages(bag: Path, topic: str) -> list[tuple[int, int, object]]:
                 for m in [store.deserialize_cdr(raw, c.msgtype)]]
 
 
-def frame_times(bag: Path) -> np.ndarray:
+def frame_times(bag: Path, fps: int = FPS) -> np.ndarray:
     """t0 + k / fps up to the last control message (annotate's --fps frames), from the bag's stamps."""
     stamps = np.array([s for s, _, _ in messages(bag, "/follower_left/joint_states")], np.int64)
-    n = int(np.floor((stamps.max() - stamps.min()) * FPS / 1e9 + 1e-9)) + 1
-    return stamps.min() + np.round(np.arange(n) * 1e9 / FPS).astype(np.int64)
+    n = int(np.floor((stamps.max() - stamps.min()) * fps / 1e9 + 1e-9)) + 1
+    return stamps.min() + np.round(np.arange(n) * 1e9 / fps).astype(np.int64)
 
 
 def latest(msgs: list[tuple[int, int, object]], t: int) -> object:
@@ -226,3 +227,31 @@ def test_bags_are_left_as_they_were(tmp_path):
     assert {p.name: p.read_bytes() for p in copy.iterdir()} == before
     assert len(decoded(tmp_path / "d", "observation.images.cam_high")) == \
         json.loads((tmp_path / "d" / "meta" / "info.json").read_text())["total_frames"]
+
+
+def with_leaders(src: Path, dest: Path, offset: float) -> Path:
+    """A copy of the bag `src` with leader arms (/leader_{left,right}/joint_states: each follower message's
+    joints + offset, same stamps and log times) and its task in metadata.yaml's custom_data."""
+    store = typestore()
+    with Reader(src) as r, BagWriter(dest, custom_data={"task": "lift the cube"}) as w:
+        for c, t, raw in r.messages():
+            w.write_raw(c.topic, c.msgtype, t, raw)
+            if c.topic.startswith("/follower_"):
+                m = store.deserialize_cdr(raw, c.msgtype)
+                m.position = np.asarray(m.position) + offset
+                w.write(c.topic.replace("follower", "leader"), t, m)
+    return dest
+
+
+def test_action_is_the_leader_arms_and_the_task_metadata_yamls(tmp_path, capsys):
+    """With trossen_aloha's leader topics in the bag, action is the leaders' joints at each frame (the
+    followers' + 0.25 here, by the same causal pick); no --task: the task is the bag's metadata.yaml's."""
+    bag = with_leaders(BAGS / NAMES[1], tmp_path / "bags" / "leader_0901", 0.25)
+    out = tmp_path / "dataset"
+    assert main(["export", "lerobot", str(bag), "--preset", "trossen_aloha", "--fps", "5", "--size", "16x12",
+                 "--cameras", "high", "--video", "none", "--out", str(out)]) == 0
+    assert "action from the leader arms" in capsys.readouterr().out
+    data = table(out, "data/chunk-000/file-000.parquet")
+    state, action = np.array(data["observation.state"]), np.array(data["action"])
+    assert np.allclose(action, state + 0.25, atol=1e-6) and len(state) == len(frame_times(bag, 5))
+    assert table(out, "meta/tasks.parquet") == {"task_index": [0], "task": ["lift the cube"]}
