@@ -36,7 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_task_args(lr)
     add_sampling_args(lr)
     add_runtime_args(lr)
-    lr.set_defaults(handler=cmd_export_lerobot, model=None)
+    next(a for a in lr._actions if a.dest == "model").help = (
+        "also annotate with this checkpoint: sarm_progress.parquet in ROOT (default: no model, no annotation)")
+    lr.set_defaults(handler=cmd_export_lerobot)
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -1,8 +1,9 @@
 """Bag and file I/O: reading episodes from rosbag2/MCAP (a recording's files as one, however split,
 compressed or missing metadata), writing bags, salvage of damaged ones, `arm reindex`, the rosbags
-typestore, Parquet tables, plots, cutting takeover fragments, and a LeRobot dataset's episode lengths
-(`lerobot`). The modules stand in layers: `salvage` and `mcap_chunks`, then `storage` (one file),
-`discover` (which files are a recording), `recording` (its files as one), then `reader` and the rest.
+typestore, Parquet tables, plots, cutting takeover fragments, a LeRobot dataset's episode lengths
+(`lerobot`) and a LeRobot v3.0 dataset writer (`lerobot_write`). The modules stand in layers: `salvage`
+and `mcap_chunks`, then `storage` (one file), `discover` (which files are a recording), `recording` (its
+files as one), then `reader` and the rest.
 
 Names are imported on first use, so importing one module (`arm_ros.io.discover`) does not load them all.
 """

@@ -118,6 +118,7 @@ def leader_preset(preset: Preset) -> Preset | None:
 
 
 def has_topics(bag: Path, topics: Sequence[str]) -> bool:
+    """Whether the bag records every one of `topics` (read from its index, no message decoded)."""
     recording = open_recording(bag)
     try:
         return set(topics) <= {c.topic for c in recording.connections}
@@ -163,13 +164,6 @@ def picked(reader: EpisodeReader, key: str, frame_ns: np.ndarray, decode: Callab
             return
 
 
-def episode_frames(bag: Path, preset: Preset, sampling: Sampling, fps: float) -> np.ndarray:
-    """The episode's frame times: annotate's frame mapping (awbc.frame_times over the first state topic)."""
-    with EpisodeReader(bag, preset, sampling) as reader:
-        _, frame_ns = awbc.frame_times(reader.stream_stamps_ns(preset.state[0].topic), fps)
-    return frame_ns
-
-
 def arm_values(reader: EpisodeReader, preset: Preset, frame_ns: np.ndarray) -> np.ndarray:
     """(frames, 14) joint values of the reader's preset's state topics at each frame."""
     per_topic = [list(picked(reader, s.topic, frame_ns, lambda m: m)) for s in preset.state]
@@ -178,9 +172,10 @@ def arm_values(reader: EpisodeReader, preset: Preset, frame_ns: np.ndarray) -> n
 
 def export_episode(writer: LeRobotWriter, bag: Path, preset: Preset, sampling: Sampling, opts: ExportOptions,
                    task: str, leaders: Preset | None) -> int:
-    """One bag into the writer; returns its frame count."""
-    frame_ns = episode_frames(bag, preset, sampling, opts.fps)
+    """One bag into the writer; returns its frame count. The frames are annotate's frame mapping
+    (awbc.frame_times over the first state topic's good messages, as pipeline.cache records them)."""
     with EpisodeReader(bag, preset, sampling) as reader:
+        _, frame_ns = awbc.frame_times(reader.stream_stamps_ns(preset.state[0].topic), opts.fps)
         state = arm_values(reader, preset, frame_ns)
         images = {feature_key(preset, cam): picked(reader, cam, frame_ns, lambda m: decode_image(m, opts.size))
                   for cam in opts.cameras}
@@ -217,8 +212,9 @@ def export_lerobot(paths: Sequence[str | Path], out: str | Path, preset: Preset,
     episodes = []
     with atomic_path(out, directory=True) as root:
         root.mkdir()
-        writer = LeRobotWriter(root, int(opts.fps), state_names(preset), [feature_key(preset, c) for c in opts.cameras],
-                               opts.video, opts.robot_type or preset.name)
+        keys = [feature_key(preset, c) for c in opts.cameras]
+        writer = LeRobotWriter(root, int(opts.fps), state_names(preset), keys, opts.video,
+                               opts.robot_type or preset.name)
         for bag, name, task in tqdm(list(zip(bags, names, tasks)), desc="exporting", unit="episode"):
             start = sum(e.frames for e in episodes)
             try:
