@@ -11,6 +11,7 @@ One call per environment does every check (LeRobot's imports cost ~10 s a call),
   awbc_weights.parquet in arm_annotation/): LeRobotDataset loads it, LeRobot's RA-BC and FrameWeights
   weigh every batch of a shuffled DataLoader over it (at `chunk_size`, and at `other_chunk_size` to show
   the comparison can fail), weighted_sampler draws over LeRobotDataset(episodes=[1, 2]);
+- `png`: the root of an export with `--video none` (PNG images in the data table), loaded the same way;
 - `flags`: per LeRobot line, lerobot-train flags to parse with this version's own config parser.
 It prints one JSON object of evidence as its last line of output.
 
@@ -173,6 +174,7 @@ def main() -> None:
     result = {"lerobot": lerobot.__version__,
               "made": make_dataset(Path(made["root"]), made["fps"], made["lengths"]),
               "loaded": loaded(root, export["probe"]),
+              "png": loaded(Path(spec["png"]["root"]), spec["png"]["probe"]),
               "compare": compare(root, weights, export["chunk_size"], export["other_chunk_size"]),
               "sample": sample(root, weights, [1, 2]),
               "flags": {line: parse_flags(flags) for line, flags in spec["flags"].items()}}

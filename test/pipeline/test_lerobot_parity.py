@@ -16,6 +16,7 @@ import subprocess
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -84,6 +85,15 @@ def exported(tmp_path_factory, bags, cache) -> Path:
 
 
 @pytest.fixture(scope="module")
+def png(tmp_path_factory, bags) -> Path:
+    """One sample bag at 5 fps, 32x24, images as PNG in the data table (--video none)."""
+    root = tmp_path_factory.mktemp("png") / "dataset"
+    assert main(["export", "lerobot", str(bags / NAMES[1]), "--preset", "trossen_aloha", "--fps", "5", "--size",
+                 "32x24", "--video", "none", "--task", "stack", "--out", str(root)]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
 def annotated(exported) -> Path:
     return exported / "arm_annotation"
 
@@ -98,7 +108,7 @@ def line(version: str) -> tuple[str, str]:
 
 
 @pytest.fixture(scope="module", params=VERSIONS)
-def evidence(request, tmp_path_factory, exported, annotated) -> tuple[str, Path, dict]:
+def evidence(request, tmp_path_factory, exported, annotated, png) -> tuple[str, Path, dict]:
     """(version, the root LeRobot's writer made, every check's evidence) from one call into the environment."""
     version = request.param
     env_python(version)
@@ -109,6 +119,7 @@ def evidence(request, tmp_path_factory, exported, annotated) -> tuple[str, Path,
             "export": {"root": exported, "weights": annotated / "awbc_weights.parquet",
                        "probe": lengths(annotated)[0] + PROBE,
                        "chunk_size": HORIZON, "other_chunk_size": 8},
+            "png": {"root": png, "probe": 7},
             "flags": {which: base + flags[name] for which, name in zip(("mine", "other"), line(version))}}
     result = side(version, spec, folder)
     assert result["lerobot"] == version
@@ -153,6 +164,19 @@ def test_lerobot_loads_the_export_frame_for_frame(evidence, exported, annotated)
             ours = next(f for k, f in enumerate(c.decode(video=0)) if k == index).to_ndarray(format="rgb24")
         theirs = np.array(image, np.int16)
         assert theirs.shape == ours.shape and np.abs(theirs - ours).max() <= 1, key
+
+
+def test_lerobot_loads_png_images_exactly(evidence, png):
+    """--video none: LeRobot reads the PNG image features of the data table, pixel for pixel."""
+    got = evidence[2]["png"]
+    data = pq.read_table(png / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    assert (got["frames"], got["episodes"], got["fps"], got["tasks"]) == (len(data["index"]), 1, 5, {"stack": 0})
+    assert got["probe"]["index"] == 7 and sorted(got["probe"]["images"]) == [
+        f"observation.images.cam_{c}" for c in ("high", "left_wrist", "right_wrist")]
+    for key, image in got["probe"]["images"].items():
+        ours = cv2.cvtColor(cv2.imdecode(np.frombuffer(data[key][7]["bytes"], np.uint8), cv2.IMREAD_COLOR),
+                            cv2.COLOR_BGR2RGB)
+        assert np.array_equal(np.array(image, np.uint8), ours), key
 
 
 def test_frame_weights_equal_lerobots_rabc_on_its_loaders_batches(evidence, annotated):
