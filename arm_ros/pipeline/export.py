@@ -40,6 +40,7 @@ from arm_ros.core.labels import labels_task
 from arm_ros.core.presets import CAMERAS, Preset, StateSource
 from arm_ros.core.sampling import Sampling, assemble_state
 from arm_ros.core.tasks import TaskChoice
+from arm_ros.core.time import seconds
 from arm_ros.io.discover import bag_name, bag_task, find_bags
 from arm_ros.io.lerobot_write import LeRobotWriter
 from arm_ros.io.reader import EpisodeReader
@@ -154,7 +155,10 @@ def picked(reader: EpisodeReader, key: str, frame_ns: np.ndarray, decode: Callab
     k = 0
     for pos, rec in enumerate(reader.good_records(key)):
         if pos in last_use:
-            held[pos] = decode(reader.message(key, rec))
+            try:
+                held[pos] = decode(reader.message(key, rec))
+            except ArmError as exc:  # passed the check, yet does not decode: a frame cannot be made of it
+                raise ArmError(f"{reader.path}: {reader.streams[key][0]} at {seconds(rec.recv_ns)}: {exc}") from None
         while k < len(picks) and int(picks[k]) in held:
             yield held[int(picks[k])]
             if last_use[int(picks[k])] == k:

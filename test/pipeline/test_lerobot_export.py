@@ -255,3 +255,24 @@ def test_action_is_the_leader_arms_and_the_task_metadata_yamls(tmp_path, capsys)
     state, action = np.array(data["observation.state"]), np.array(data["action"])
     assert np.allclose(action, state + 0.25, atol=1e-6) and len(state) == len(frame_times(bag, 5))
     assert table(out, "meta/tasks.parquet") == {"task_index": [0], "task": ["lift the cube"]}
+
+
+def test_an_image_that_does_not_decode_is_one_line_naming_bag_topic_and_time(tmp_path, capsys):
+    """A JPEG with its start and end markers but nothing decodable between passes the message check and
+    is refused when its frame is made: one line naming the bag, the topic and the message's time."""
+    store, src, bag = typestore(), BAGS / NAMES[1], tmp_path / "bags" / "broken_0901"
+    topic = "/cam_high/camera/color/image_rect_raw/compressed"
+    with Reader(src) as r, BagWriter(bag) as w:
+        broken = None
+        for c, t, raw in r.messages():
+            if c.topic == topic and broken is None:
+                m = store.deserialize_cdr(raw, c.msgtype)
+                m.data, broken = np.frombuffer(b"\xff\xd8" + bytes(64) + b"\xff\xd9", np.uint8), t
+                raw = store.serialize_cdr(m, c.msgtype)
+            w.write_raw(c.topic, c.msgtype, t, raw)
+    assert main(["export", "lerobot", str(bag), "--preset", "trossen_aloha", "--fps", "5", "--size", "16x12",
+                 "--task", "stack", "--out", str(tmp_path / "d")]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("arm: error:")]
+    assert errors == [f"arm: error: {bag}: {topic} at {broken / 1e9:.3f} s: CompressedImage (jpeg) data of 68 "
+                      "bytes does not decode"]
+    assert not (tmp_path / "d").exists()
