@@ -217,8 +217,8 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, extra, says)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_bags_are_left_as_they_were(tmp_path):
-    """Exporting reads the bags only (a copy, exported, is byte-identical afterwards)."""
+def test_h264_export_leaves_the_bag_as_it_was(tmp_path):
+    """--video h264 holds every frame; exporting only reads the bag (a copy is byte-identical afterwards)."""
     copy = tmp_path / "bags" / NAMES[1]
     shutil.copytree(BAGS / NAMES[1], copy)
     before = {p.name: p.read_bytes() for p in copy.iterdir()}
