@@ -45,7 +45,7 @@ browser:
 	  else echo "browser test: run 'sudo apt-get install chromium chromium-driver' to enable it"; fi; fi
 
 test: venv browser
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -n 2 --dist loadfile test
 
 bench: venv
 	$(PY) bench/io_bench.py

@@ -9,6 +9,10 @@ from arm_ros.testing.dds import claim_domain
 # held (by lock file) for the session's life: concurrent sessions never hear each other.
 os.environ["ROS_DOMAIN_ID"] = str(claim_domain())
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# `make test` runs two pytest-xdist workers, one per core: each keeps to one torch thread (and the processes it
+# starts inherit that), since two workers of two threads on two cores run torch 4-20x slower.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 

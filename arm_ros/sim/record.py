@@ -14,6 +14,7 @@ import json
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -282,14 +283,15 @@ def plan(n_episodes: int, seed_start: int, variants: list[str], slowdown: tuple[
 
 
 def record_all(specs: list[EpisodeSpec], out_dir: str | Path, workers: int = 2) -> Iterator[dict]:
-    """Record episodes in `workers` processes, yielding summaries as they finish."""
+    """Record episodes in `workers` processes, yielding summaries as they finish. The workers are spawned,
+    not forked: a fork of a caller with threads running (torch's pool, a test runner's) can deadlock."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if workers <= 1:
         for spec in specs:
             yield record_episode(spec, out_dir)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(record_episode, spec, out_dir) for spec in specs]
         for fut in futures:
             yield fut.result()
