@@ -36,6 +36,7 @@ import numpy as np
 
 from arm_ros.core.atomic import atomic_path
 from arm_ros.core.errors import ArmError
+from arm_ros.core.tasks import is_instruction
 
 LABELS_FORMAT = "arm_ros.labels/1"
 SUFFIXES = (".labels.json", ".truth.json")
@@ -156,7 +157,7 @@ def load_labels(path: Path, completion_eps: float = 1e-3) -> EpisodeLabels:
 def _task(path: Path, data: dict) -> str | None:
     """The optional `task` field: non-empty text, or absent (null) in older files."""
     task = data.get("task")
-    if task is not None and (not isinstance(task, str) or not task.strip()):
+    if task is not None and not is_instruction(task):
         raise ArmError(f"{path}: task must be a non-empty instruction, got {task!r}")
     return task
 

@@ -24,6 +24,12 @@ from pathlib import Path
 from arm_ros.core.errors import ArmError
 
 
+def is_instruction(value: object) -> bool:
+    """Whether `value` can be a task instruction: text with something in it. The one test behind every
+    place an instruction comes from (--task, a task map, a labels file, a bag's metadata)."""
+    return isinstance(value, str) and bool(value.strip())
+
+
 @dataclass(frozen=True)
 class TaskChoice:
     """What the command line says about tasks: `--task` and the `--task-map` entries, in file order."""
@@ -34,7 +40,7 @@ class TaskChoice:
     @classmethod
     def of(cls, task: str | None = None, task_map: str | Path | None = None) -> TaskChoice:
         """From the `--task` and `--task-map` flags (a bad mapping file fails here, before any bag is read)."""
-        if task is not None and not task.strip():
+        if task is not None and not is_instruction(task):
             raise ArmError("--task: the instruction is empty")
         return cls(task, load_task_map(Path(task_map)) if task_map else ())
 
@@ -62,7 +68,7 @@ def load_task_map(path: Path) -> tuple[tuple[str, str], ...]:
     if not isinstance(data, dict) or not data:
         raise ArmError(f"{path}: a task map is a mapping of bag name or glob to instruction, got "
                        f"{type(data).__name__ if data else 'nothing'}")
-    bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str) or not v.strip()]
+    bad = [k for k, v in data.items() if not is_instruction(k) or not is_instruction(v)]
     if bad:
         raise ArmError(f"{path}: entry {bad[0]!r}: bag name and instruction must both be non-empty text")
     return tuple(data.items())

@@ -21,7 +21,7 @@ import yaml
 
 from arm_ros.core.errors import BagError
 from arm_ros.core.labels import SUFFIXES as LABELS_SUFFIXES
-from arm_ros.core.tasks import TaskChoice, resolve_task
+from arm_ros.core.tasks import TaskChoice, is_instruction, resolve_task
 from arm_ros.core.time import NS
 from arm_ros.io.lerobot_dataset import dataset_episode_paths, dataset_fingerprint, episode_ref, episode_task, is_dataset
 from arm_ros.io.storage import COMPRESSED_SUFFIXES, STORAGE_SUFFIXES, file_span
@@ -192,7 +192,7 @@ def metadata_task(bag: Path) -> str | None:
         return None
     custom = info.get("custom_data") or {}
     task = custom.get("task") if isinstance(custom, dict) else None
-    if task is not None and (not isinstance(task, str) or not task.strip()):
+    if task is not None and not is_instruction(task):
         raise BagError(f"{meta}: custom_data.task must be a non-empty instruction, got {task!r}")
     return task
 
