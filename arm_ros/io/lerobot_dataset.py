@@ -17,7 +17,8 @@ Sampling's rate from the episode's first frame, each stream contributing its lat
 tick and within max_age. A frame has one time, its `timestamp`, so the streams are judged by it as by a
 receive time (no header stamp to check, no latency allowance). Only the frames the ticks pick are decoded: a
 video is sought to the keyframe at or before the frame (LeRobot's PyAV rule: `from_timestamp + timestamp`,
-backward seek) and decoded forward to it, matched within LeRobot's tolerance (1e-4 s). `frames_decoded`
+backward seek; with B-frames, as hevc has, sought again until the keyframe is shown at or before
+the frame) and decoded forward to it, matched within LeRobot's tolerance (1e-4 s). `frames_decoded`
 counts every frame the video decoders produced, `frames_picked` the frames the ticks used.
 
 The preset's `lerobot:` section (core.presets) maps the feature keys to ARM's cameras and state; state joints
@@ -223,13 +224,30 @@ class _Video:
             raise BagError(f"{path}: not a readable video ({type(exc).__name__}: {exc})") from None
         self.codec = self.stream.codec_context.name
 
+    def _seek(self, target: float) -> Iterator[av.Packet]:
+        """The stream's packets from the keyframe at or before `target` (by presentation time). FFmpeg
+        seeks an mp4 by decode time, so with B-frames (hevc) it can land on a keyframe shown after the
+        target: then seek again a frame earlier, until the keyframe it lands on is shown by the target."""
+        tb = float(self.stream.time_base)
+        step = max(1, round(1 / (float(self.stream.average_rate or 1000) * tb)))
+        ts, start = round(target / tb), self.stream.start_time or 0
+        while True:
+            self.container.seek(ts, backward=True, any_frame=False, stream=self.stream)
+            packets = self.container.demux(self.stream)
+            first = next((p for p in packets if p.pts is not None), None)
+            if first is None or first.pts * tb <= target + TOLERANCE_S or ts < start:
+                break
+            ts -= step
+        if first is not None:
+            yield first
+        yield from packets
+
     def frame(self, t_s: float) -> np.ndarray:
         """The RGB frame at episode time `t_s` (HxWx3 uint8)."""
         target = self.offset_s + t_s
         tb = float(self.stream.time_base)
         try:
-            self.container.seek(round(target / tb), backward=True, any_frame=False, stream=self.stream)
-            for frame in self.container.decode(self.stream):
+            for frame in (f for packet in self._seek(target) for f in packet.decode()):
                 self.counts[0] += 1
                 if frame.pts is None or frame.pts * tb < target - TOLERANCE_S:
                     continue
