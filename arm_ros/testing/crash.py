@@ -86,7 +86,12 @@ class Run:
         return self.proc.exitcode
 
     def kill(self) -> None:
-        os.kill(self.proc.pid, signal.SIGKILL)
+        """SIGKILL it; one that ended between the caller's poll and now (a forkserver child is reaped by the
+        server, so its pid can be gone) is left to `wait` for its exit code."""
+        try:
+            os.kill(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
     def wait(self, timeout: float) -> int:
         if isinstance(self.proc, subprocess.Popen):

@@ -263,7 +263,10 @@ def test_queue_order_uncertain_first_and_one_key_accept(browser, tmp_path, capsy
         _keys(browser, "j")
         assert _at(browser)["cursor"] == unsure[1]  # j: the next most uncertain unlabelled interval
         assert "accept every interval the model is sure of" in browser.find_element("id", "keys").text
-        _keys(browser, "n")
+        _keys(browser, "n")  # the next episode in the queue's order, shown once the page has fetched it
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        WebDriverWait(browser, WAIT_S).until(lambda d: d.execute_script("return ep.name") != queued[0])
         assert _at(browser)["name"] == queued[1]
     finally:
         server.stop()
