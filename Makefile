@@ -44,8 +44,12 @@ browser:
 	    apt-get install -y -qq --no-install-recommends chromium chromium-driver; \
 	  else echo "browser test: run 'sudo apt-get install chromium chromium-driver' to enable it"; fi; fi
 
+# Everything but the DDS tests on two pytest-xdist workers (one per core; a file stays on one worker), then the
+# DDS tests (marker `ros`) alone, serially: their live timing must hold beside one busy core (their own CPU hog),
+# not beside two workers and the processes those start. Both parts run; either failing fails the target.
 test: venv browser
-	$(PY) -m pytest -q -n 2 --dist loadfile test
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not ros" test; a=$$?; \
+	$(PY) -m pytest -q -m ros test; b=$$?; test $$a -eq 0 && test $$b -eq 0
 
 bench: venv
 	$(PY) bench/io_bench.py
