@@ -154,6 +154,18 @@ def find_bags(paths: Iterable[str | Path]) -> list[Path]:
     return found
 
 
+def find_named_bags(paths: Sequence[str | Path]) -> list[Path]:
+    """find_bags for commands whose outputs are named after the bags: none found, or two bags of one name,
+    is refused before anything is read."""
+    bags = find_bags(paths)
+    if not bags:
+        raise BagError(f"no bags found in {' '.join(map(str, paths))}")
+    names = [bag_name(b) for b in bags]
+    if len(set(names)) != len(names):
+        raise BagError("two bags share a name; outputs are named after bags, so give them distinct names")
+    return bags
+
+
 def _file_bag(path: Path) -> Path:
     if path.name.endswith(COMPRESSED_SUFFIXES):
         raise BagError(f"{path}: a zstd-compressed storage file is read through its bag's {METADATA}; if that is "

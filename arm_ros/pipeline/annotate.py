@@ -45,7 +45,7 @@ from arm_ros.core.progress import anchor_tick, reconstruct_predictions
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.time import NS
 from arm_ros.core.tasks import TaskChoice
-from arm_ros.io.discover import bag_name, bag_task, find_bags
+from arm_ros.io.discover import bag_name, bag_task, find_named_bags
 from arm_ros.io.fragments import fragment_start
 from arm_ros.io.lerobot_dataset import episode_ref, load_dataset
 from arm_ros.io.plots import episode_plot, summary_plot
@@ -251,12 +251,8 @@ def annotate(paths: Sequence[str | Path], out: str | Path, engine: Engine, prese
     sampling = sampling or Sampling(rate_hz=engine.cfg.rate_hz)
     out = Path(out)
     parts = out / ".parts"  # created by the first part saved: a run that fails leaves no empty folder
-    bags = find_bags(paths)
-    if not bags:
-        raise ArmError(f"no bags found in {' '.join(map(str, paths))}")
+    bags = find_named_bags(paths)
     names = [bag_name(b) for b in bags]
-    if len(set(names)) != len(names):
-        raise ArmError("two bags share a name; outputs are named after bags, so give them distinct names")
     dataset = _target_dataset(bags) if opts.into_dataset else None
     clean_stale_temps(out, parts, out / "labels")  # a killed run's temporaries, never a live run's
     clean_cache(cache_dir)

@@ -41,7 +41,7 @@ from arm_ros.core.presets import CAMERAS, Preset, StateSource
 from arm_ros.core.sampling import Sampling, assemble_state
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.core.time import seconds
-from arm_ros.io.discover import bag_name, bag_task, find_bags
+from arm_ros.io.discover import bag_name, bag_task, find_named_bags
 from arm_ros.io.lerobot_write import LeRobotWriter
 from arm_ros.io.reader import EpisodeReader
 from arm_ros.io.recording import open_recording
@@ -201,12 +201,8 @@ def export_lerobot(paths: Sequence[str | Path], out: str | Path, preset: Preset,
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not opts.overwrite:
         raise ArmError(f"{out}: exists and is not empty; give another --out or --overwrite to replace it")
-    bags = find_bags(paths)
-    if not bags:
-        raise ArmError(f"no bags found in {' '.join(map(str, paths))}")
+    bags = find_named_bags(paths)
     names = [bag_name(b) for b in bags]
-    if len(set(names)) != len(names):
-        raise ArmError("two bags share a name; give the bags distinct names")
     tasks = [bag_task(b, opts.tasks, known_tasks, labels_task(b)) for b in bags]
     leaders = leader_preset(preset)
     if leaders is not None and not all(has_topics(b, preset.leader) for b in bags):
