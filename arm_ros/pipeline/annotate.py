@@ -55,7 +55,7 @@ from arm_ros.pipeline.cache import EpisodeSteps, clean_cache, read_encoded, step
 from arm_ros.pipeline.engine import Engine, window_starts
 from arm_ros.core.progress import ScorerSettings
 from arm_ros.pipeline.scorer import CausalScorer
-from arm_ros.pipeline.weights import SARM_SCHEMA, FrameSource, WeightOptions, episode_frames, write_frame_outputs
+from arm_ros.pipeline.weights import FrameSource, WeightOptions, episode_frames, write_frame_outputs, write_sarm
 
 log = logging.getLogger("arm_ros.annotate")
 
@@ -316,7 +316,7 @@ def write_into_dataset(root: Path, annotations: Sequence[EpisodeAnnotation], epi
     progress, `index` the dataset's global index (dataset_from_index + frame_index), `episode_index` its
     own; atomic, and the only file written into the dataset."""
     ds = load_dataset(root)
-    columns: dict[str, list] = {name: [] for name in SARM_SCHEMA.names}
+    columns: dict[str, list] = {name: [] for name in ("index", "episode_index", "frame_index", "progress")}
     for a, k in zip(annotations, episode_index):
         frames, ep = episode_frames(a, None), ds.episode(k)
         if len(frames) != int(ep["length"]):
@@ -326,10 +326,8 @@ def write_into_dataset(root: Path, annotations: Sequence[EpisodeAnnotation], epi
         columns["index"] += range(start, start + len(frames))
         columns["episode_index"] += [k] * len(frames)
         columns["frame_index"] += range(len(frames))
-        columns["progress_sparse"] += frames.progress.tolist()
-        columns["progress_dense"] += frames.progress.tolist()
-    metadata = {"reward_model_path": engine.model_path, "model_id": engine.model_id, "fps": format(ds.fps, "g")}
-    return write_table(root / "sarm_progress.parquet", columns, SARM_SCHEMA.with_metadata(metadata))
+        columns["progress"] += frames.progress.tolist()
+    return write_sarm(root / "sarm_progress.parquet", columns, engine.model_path, engine.model_id, ds.fps)
 
 
 def _logging_above(bar: tqdm, results: Iterable) -> Iterator:

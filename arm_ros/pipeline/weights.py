@@ -164,14 +164,20 @@ def write_frame_outputs(annotations: Sequence[EpisodeAnnotation], out: Path, opt
     weights = awbc.weights(np.concatenate(gains), opts.rule, stats, awbc.Thresholds(kappa=opts.kappa))
     columns = _columns(frames, gains, weights)
     write_table(out / "awbc_weights.parquet", columns, AWBC_SCHEMA)
-    metadata = {"reward_model_path": model_path, "model_id": model_id, "fps": "" if opts.fps is None else
-                format(opts.fps, "g")}
-    write_table(out / "sarm_progress.parquet", {**columns, "progress_sparse": columns["progress"],
-                                                "progress_dense": columns["progress"]},
-                SARM_SCHEMA.with_metadata(metadata))
+    write_sarm(out / "sarm_progress.parquet", columns, model_path, model_id, opts.fps)
     write_mapping(out / "mapping.json", frames, opts.fps, sources)
     stats.save(out / STATS_FILE, source)
     return weights
+
+
+def write_sarm(path: Path, columns: Mapping[str, Sequence], model_path: str, model_id: str,
+               fps: float | None) -> Path:
+    """LeRobot's RA-BC input at `path`: `columns` gives each frame's index, episode_index, frame_index and
+    progress (ARM's one progress is both the sparse and the dense head's); the model and fps as metadata."""
+    metadata = {"reward_model_path": model_path, "model_id": model_id, "fps": "" if fps is None else format(fps, "g")}
+    return write_table(path, {**{k: columns[k] for k in ("index", "episode_index", "frame_index")},
+                              "progress_sparse": columns["progress"], "progress_dense": columns["progress"]},
+                       SARM_SCHEMA.with_metadata(metadata))
 
 
 def _columns(frames: Sequence[EpisodeFrames], gains: Sequence[np.ndarray], weights: np.ndarray) -> dict:
