@@ -13,6 +13,7 @@ model trained on one rig is not needed on another (docs/training.md's cold-start
 """
 from __future__ import annotations
 
+import atexit
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -56,7 +57,8 @@ def _patch(text: str, old: str, new: str, path: Path) -> str:
 
 def model_path(rig: str = "default", xml: str = "bimanual_viperx_transfer_cube.xml") -> Path:
     """Path of gym-aloha's model `xml` (transfer cube, insertion) patched with a rig's cameras: the assets,
-    which every task's model includes, are patched once per process and rig in a temporary directory."""
+    which every task's model includes, are patched once per process and rig in a temporary directory,
+    removed when the process exits (a sim worker each, so they would pile up in /tmp)."""
     return _patched_assets(rig) / xml
 
 
@@ -68,6 +70,7 @@ def _patched_assets(rig: str) -> Path:
         raise ValueError(f"unknown rig {rig!r}; choose from {', '.join(RIGS)}")
     cams = RIGS[rig]
     out = Path(tempfile.mkdtemp(prefix=f"arm_ros_aloha_{rig}_"))
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
     shutil.copytree(ASSETS_DIR, out, dirs_exist_ok=True)
     scene = out / "scene.xml"
     text = scene.read_text()
