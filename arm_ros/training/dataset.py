@@ -86,12 +86,17 @@ def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple
     skipped with a warning."""
     paths = list(paths)
     episodes = []
+    claimed: dict[Path, Path] = {}  # labels file -> the bag it was found for
     for bag in tqdm(find_bags(paths), desc="reading bags", unit="bag", leave=False):
         lab = choose_labels(bag, labels)
         if lab is None:
             if require_labels:
                 log.warning("%s: no .labels.json or .truth.json beside it or in --labels; skipped", bag)
             continue
+        if lab.path is not None and lab.path in claimed:  # a --labels folder matches by bag name: two same-named bags would share it
+            raise ArmError(f"{lab.path}: found for two bags of one name, {claimed[lab.path]} and {bag}; keep "
+                           "each bag's labels beside it or give the bags distinct names")
+        claimed[lab.path] = bag
         steps = read_steps(bag, preset, image_size, sampling, cache_dir=cache_dir)
         if len(steps.tick_ns) != len(lab.tick_ns) or (steps.tick_ns != lab.tick_ns).any():
             raise ArmError(f"{lab.path}: tick times do not match the bag's {len(steps.tick_ns)} ticks at "

@@ -230,3 +230,16 @@ def test_eval_reports_both_progress_errors_per_episode(tmp_path, capsys):
     ticks = [len(load_labels(labels_path(BAGS / n)).tick_ns) for n in NAMES]
     weighted = sum(e["progress_mse"] * n for e, n in zip(arm["per_episode"], ticks)) / sum(ticks)
     assert weighted == pytest.approx(arm["progress_mse"], rel=1e-5)
+
+
+def test_same_named_bags_sharing_a_labels_folder_are_refused(bags, tmp_path, capsys):
+    """A --labels folder matches by bag name, so two same-named bags in different folders would both get
+    one file's labels: refused in one line naming the file and both bags."""
+    for rig in ("rig_a", "rig_b"):
+        shutil.copytree(BAGS / NAMES[0], tmp_path / rig / NAMES[0])
+    rc = main(["train", str(tmp_path / "rig_a"), str(tmp_path / "rig_b"), "--labels", str(bags / "human"),
+               "--out", str(tmp_path / "m"), "--cache", str(tmp_path / "cache"), *TINY])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc != 0 and not (tmp_path / "m").exists()
+    assert f"{bags / 'human' / NAMES[0]}.labels.json: found for two bags of one name" in err
+    assert str(tmp_path / "rig_a" / NAMES[0]) in err and str(tmp_path / "rig_b" / NAMES[0]) in err
