@@ -29,6 +29,7 @@ OPEN, CLOSED = 1.0, 0.0  # gym-aloha's normalised gripper command
 RIGHT_GRASP = (0.012, 0.0, 0.006)
 LEFT_GRASP = (-0.016, 0.0, -0.006)
 MISS_OFFSET = (0.075, 0.095)  # the miss variant's grip site, metres from the cube's centre along x
+LEFT_LEAD = 1.5  # the left arm sets off for the handover this long (times the slowdown) before the right arrives
 
 
 @dataclass
@@ -113,13 +114,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
     k = slowdown
-    dx, dy, dz = RIGHT_GRASP
-    pick = [
-        Segment(1.5 * k, _cube((dx, dy, dz + 0.10), "pick_aligned", OPEN)),
-        Segment(1.0 * k, _cube((dx, dy, dz), "pick_aligned", OPEN)),
-        Segment(0.6 * k, _cube((dx, dy, dz), "pick_aligned", CLOSED)),
-        Segment(1.0 * k, _cube((dx, dy, dz + 0.12), "pick_aligned", CLOSED)),
-    ]
+    pick = pick_segments(k)
     right: list[Segment] = []
     if variant == "miss":
         # Beside the cube along x (the fingers close along y): the grip site 7.5-9.5 cm from the
@@ -148,12 +143,32 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
     right += [Segment(1.5 * k, _at(MEET, "pick", CLOSED))]
     t_meet = sum(s.duration for s in right)
-    right += [Segment(3.0 * k, None),
-              Segment(0.6 * k, _at(MEET, "pick", OPEN)),
-              Segment(1.0 * k, _at(MEET + [0.10, 0, 0.05], "pick", OPEN)),
-              Segment(1.0 * k, None)]
-    left = [Segment(max(0.0, t_meet - 1.5 * k), None),
-            Segment(2.0 * k, _at(MEET + [-0.12, 0, 0], "side", OPEN)),
+    right_release, left_take = handover_segments(k)
+    return right + right_release, [Segment(max(0.0, t_meet - LEFT_LEAD * k), None), *left_take]
+
+
+def pick_segments(k: float) -> list[Segment]:
+    """The right arm's pick, `k` times the script's pace: above the cube with the gripper open, down,
+    close, lift. Targets follow the cube where it lies when each segment starts (so a regrasp, or the
+    expert of arm_ros.sim.expert, goes where the cube actually is)."""
+    dx, dy, dz = RIGHT_GRASP
+    return [
+        Segment(1.5 * k, _cube((dx, dy, dz + 0.10), "pick_aligned", OPEN)),
+        Segment(1.0 * k, _cube((dx, dy, dz), "pick_aligned", OPEN)),
+        Segment(0.6 * k, _cube((dx, dy, dz), "pick_aligned", CLOSED)),
+        Segment(1.0 * k, _cube((dx, dy, dz + 0.12), "pick_aligned", CLOSED)),
+    ]
+
+
+def handover_segments(k: float) -> tuple[list[Segment], list[Segment]]:
+    """The handover at MEET once the right arm has brought the cube there: the right arm's (hold, let go,
+    back off) and the left arm's (to the side of the cube, grasp, take it away). The left arm's segments
+    start LEFT_LEAD * k before the right arm arrives, the right arm's when it has."""
+    right = [Segment(3.0 * k, None),
+             Segment(0.6 * k, _at(MEET, "pick", OPEN)),
+             Segment(1.0 * k, _at(MEET + [0.10, 0, 0.05], "pick", OPEN)),
+             Segment(1.0 * k, None)]
+    left = [Segment(2.0 * k, _at(MEET + [-0.12, 0, 0], "side", OPEN)),
             Segment(1.5 * k, _cube(LEFT_GRASP, "side", OPEN)),
             Segment(0.6 * k, _cube(LEFT_GRASP, "side", CLOSED)),
             Segment(0.9 * k, None),
