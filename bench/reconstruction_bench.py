@@ -13,7 +13,14 @@ episode length (< 60 s, 60-120 s, > 120 s), successful and failed, by the stage 
 happened (long-horizon episodes), and the drift of the causal running progress (the live node's)
 before the completion anchor: its mean signed error against the physical progress.
 
+`--model NAME=CKPT` adds, per trained model and in the same rows, the model's own MIMO progress (what
+`arm annotate` and `arm eval` give) against the physical progress and against the labels' own
+reconstruction (with the model's stored statistics), and the drift of its causal running progress (the
+live node's, `arm annotate --mode causal`) before the anchor.
+
     .venv/bin/python bench/reconstruction_bench.py --train /tmp/rec/train --eval /tmp/rec/eval
+    .venv/bin/python bench/reconstruction_bench.py --train /tmp/r22/*/train --eval /tmp/r22/*/eval \
+        --model all=/tmp/r22/m_all long=/tmp/r22/m_long
 """
 from __future__ import annotations
 
@@ -31,6 +38,9 @@ from arm_ros.core.labels import completion_from_labels
 from arm_ros.core.presets import load_preset
 from arm_ros.core.progress import RunningProgress, StepSizes, label_progress
 from arm_ros.model.config import ModelConfig
+from arm_ros.pipeline.annotate import AnnotateOptions, EncodedEpisode, annotate_episodes
+from arm_ros.pipeline.cache import encode_cached
+from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.training.config import STEP_SIZES
 from arm_ros.training.dataset import Episode, dataset_statistics, load_episodes
 
@@ -81,22 +91,58 @@ def groups(e: Episode) -> list[str]:
     return out + ([f"flaw in stage {stage}"] if stage else [])
 
 
-def table(eval_eps: Sequence[Episode], cfgs: dict[str, ModelConfig]) -> list[str]:
-    rows: dict[str, dict[str, list[tuple[float, float | None]]]] = {}
-    for e in eval_eps:
-        for mode, cfg in cfgs.items():
-            result = score(e, cfg)
-            for g in groups(e):
-                rows.setdefault(g, {}).setdefault(mode, []).append(result)
-    out = ["| episodes | n | " + " | ".join(f"MSE {m} | drift {m}" for m in cfgs) + " |",
-           "| --- | ---: | " + " | ".join("---: | ---:" for _ in cfgs) + " |"]
+def model_scores(engine: Engine, eval_eps: Sequence[Episode], preset, cache: Path | None
+                 ) -> list[tuple[float, float, float | None]]:
+    """Per held-out episode: (MSE of the model's MIMO progress vs physical, vs the labels' own progress,
+    mean signed error of its causal running progress before the labels' completion anchor)."""
+    eps = load_episodes([e.bag for e in eval_eps], preset, tuple(engine.cfg.image_size), cache, known=engine.cfg.tasks)
+    encoded = [EncodedEpisode(e.steps.name, e.steps, encode_cached(engine.encoder, e.steps.images, e.steps.key, cache),
+                              task=e.task) for e in eps]
+    mimo = annotate_episodes(engine, encoded, AnnotateOptions(mode="mimo"))
+    causal = annotate_episodes(engine, encoded, AnnotateOptions(mode="causal"))
+    out = []
+    for e, m, c in zip(eps, mimo, causal):
+        own = own_progress(e, engine.cfg)
+        before = completion_from_labels(e.labels.labels, e.labels.success) < 0.5
+        drift = float(np.mean(c.progress[before] - e.labels.progress[before])) if before.any() else None
+        out.append((float(np.mean((m.progress - e.labels.progress) ** 2)), float(np.mean((m.progress - own) ** 2)),
+                    drift))
+    return out
+
+
+def own_progress(e: Episode, cfg: ModelConfig) -> np.ndarray:
+    """The labels' own reconstruction with `cfg`'s statistics for the episode's task."""
+    index = cfg.tasks.index(e.task)
+    ref, rho = cfg.task_statistics(index)
+    completion = completion_from_labels(e.labels.labels, e.labels.success)
+    return label_progress(e.labels.labels, completion, ref, rho, cfg.step_sizes(index).of(e.steps.state, e.steps.valid))
+
+
+def _mean(values: Sequence[float | None], fmt: str) -> str:
+    kept = [v for v in values if v is not None]
+    return format(float(np.mean(kept)), fmt) if kept else "-"
+
+
+def table(eval_eps: Sequence[Episode], cfgs: dict[str, ModelConfig],
+          models: dict[str, list[tuple[float, float, float | None]]] | None = None) -> list[str]:
+    models = models or {}
+    rows: dict[str, list[int]] = {}
+    for k, e in enumerate(eval_eps):
+        for g in groups(e):
+            rows.setdefault(g, []).append(k)
+    labels = {mode: [score(e, cfg) for e in eval_eps] for mode, cfg in cfgs.items()}
+    head = [c for m in cfgs for c in (f"labels ({m}) MSE", "drift")]
+    head += [c for n in models for c in (f"{n} MSE", f"{n} vs labels", f"{n} drift")]
+    out = ["| episodes | n | " + " | ".join(head) + " |", "| --- | ---: |" + " ---: |" * len(head)]
     for g in sorted(rows, key=lambda g: (g != "all", g)):
+        idx = rows[g]
         cells = []
         for mode in cfgs:
-            mses = [m for m, _ in rows[g][mode]]
-            drifts = [d for _, d in rows[g][mode] if d is not None]
-            cells += [f"{np.mean(mses):.4f}", f"{np.mean(drifts):+.3f}" if drifts else "-"]
-        out.append(f"| {g} | {len(rows[g][next(iter(cfgs))])} | " + " | ".join(cells) + " |")
+            cells += [_mean([labels[mode][k][0] for k in idx], ".4f"), _mean([labels[mode][k][1] for k in idx], "+.3f")]
+        for scores in models.values():
+            cells += [_mean([scores[k][0] for k in idx], ".4f"), _mean([scores[k][1] for k in idx], ".4f"),
+                      _mean([scores[k][2] for k in idx], "+.3f")]
+        out.append(f"| {g} | {len(idx)} | " + " | ".join(cells) + " |")
     return out
 
 
@@ -106,7 +152,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval", type=Path, nargs="+", required=True, help="held-out sim folders (truth beside the bags)")
     p.add_argument("--preset", default="trossen_aloha")
     p.add_argument("--cache", type=Path, default=None, help="decoded-step cache (default: none)")
+    p.add_argument("--model", nargs="+", default=[], metavar="NAME=CKPT", help="trained models to add rows for")
+    p.add_argument("--threads", type=int, default=None, help="torch threads for --model (default: torch's)")
     args = p.parse_args(argv)
+    named = [m.partition("=") for m in args.model]
+    if any(not sep or not name for name, sep, _ in named):
+        print("reconstruction_bench: --model takes NAME=CKPT", file=sys.stderr)
+        return 2
     preset = load_preset(args.preset)
     try:
         train = [as_person_labelled(e) for e in load_episodes(args.train, preset, IMAGE_SIZE, args.cache)]
@@ -122,7 +174,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(train)} training episodes, {len(eval_eps)} held out; " + "; ".join(
         f"{mode}: reference {cfg.ref_progress_steps:.1f}, regress fraction {cfg.regress_fraction:.2f}"
         for mode, cfg in cfgs.items()))
-    print("\n".join(table(eval_eps, cfgs)))
+    try:
+        models = {name: model_scores(load_engine(path, threads=args.threads), eval_eps, preset, args.cache)
+                  for name, _, path in named}
+    except ArmError as exc:
+        print(f"reconstruction_bench: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(table(eval_eps, cfgs, models)))
     return 0
 
 
