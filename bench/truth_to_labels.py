@@ -17,7 +17,18 @@ import shutil
 import sys
 from pathlib import Path
 
-from arm_ros.core.labels import labels_from_progress, load_labels, write_labels
+import numpy as np
+
+from arm_ros.core.labels import LABEL_THRESHOLD, labels_from_progress, load_labels, write_labels
+
+
+def follows_rule(labels: np.ndarray, progress: np.ndarray) -> bool:
+    """Whether the truth's labels are the labelling rule applied to its progress. The sim labels from the
+    unrounded progress and stores it to 4 decimals, so a change within that rounding of the threshold
+    may fall either way."""
+    rule = labels_from_progress(progress)
+    delta = np.abs(np.diff(np.asarray(progress, np.float64)))
+    return bool(np.all((rule == labels) | (np.abs(delta - LABEL_THRESHOLD) <= 1e-4)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,11 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     successes = 0
     for path in truths:
         truth = load_labels(path)
-        labels = labels_from_progress(truth.progress)
-        if labels.tolist() != truth.labels.tolist():
+        if not follows_rule(truth.labels, truth.progress):
             print(f"{path}: labels differ from the labelling rule applied to its progress", file=sys.stderr)
             return 1
-        write_labels(args.out / f"{truth.episode}.labels.json", truth.episode, truth.tick_ns, labels.tolist(),
+        write_labels(args.out / f"{truth.episode}.labels.json", truth.episode, truth.tick_ns, truth.labels.tolist(),
                      truth.success, "human")
         successes += truth.success
     if args.move_truth:
