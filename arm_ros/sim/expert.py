@@ -50,10 +50,10 @@ REST_Z = 0.02  # the cube's centre resting on the table (its half size)
 TABLE_MARGIN = 0.01  # the cube's centre at most this far above REST_Z: lying on the table
 OFF_TABLE_Z = -0.01  # the cube's centre below this: fallen off the table (the table top is at z = 0)
 HOLD_DIST = 0.045  # the right grip site this close to the cube's centre, gripper closed: the cube is in it
-# The left grip site from the right one's where the script's left gripper starts closing at the handover,
-# and where it has closed (measured: seeds 0, 3 and 5 at slowdown 1)
-LEFT_APPROACH = np.array([-0.024, 0.0, -0.026])
-LEFT_SHUT = np.array([-0.003, 0.0, -0.024])
+# Where the left grip site heads at a handover half done: the script's own targets (coming in, closing),
+# x and y from the right grip site (which holds still), z from the cube (which can hang low in the grasp)
+LEFT_APPROACH = np.array([-0.016, 0.0, -0.006])
+LEFT_SHUT = np.array([0.012, 0.0, -0.010])
 LEFT_HOLD_DIST = 0.06  # the left gripper holds the cube this far from its grip site (it grasps the cube's end)
 NEAR_DIST = 0.08  # a gripper this close to the cube lets go of it (or backs off) before the other one works
 CLOSED_BELOW = 0.85  # normalised gripper position below this: closed on something (fully open reads 0.97)
@@ -159,36 +159,48 @@ class Expert:
         start = qpos.copy()
         start[:16] = START_ARM_POSE
         rot = transfer.orientations(self.ik, start)  # the script's named orientations, from the start pose
-        if scene.cube[2] < OFF_TABLE_Z:
-            return Plan("cannot", f"the cube is off the table: its centre is at z = {scene.cube[2]:.2f} m, "
-                                  "below the table top")
-        if scene.right_holds and scene.left_coming:
-            stage, (r_segs, l_segs), why = "handover", self._handover(scene), "both grippers are on the cube"
-            shut = {0, 1} if scene.closed(0) else {1}  # an open left gripper still comes in, grasps, then shuts
-        elif scene.left_at_grasp:
-            stage, (r_segs, l_segs), why = "finish", self._finish(scene), "the left gripper holds the cube"
-            shut = {0}
-        elif scene.right_holds:
-            stage, (r_segs, l_segs), why = "carry", self._carry(), "the right gripper holds the cube in the air"
-            shut = {1}
-        elif not scene.on_table:
-            stage, (r_segs, l_segs), why = "wait", ([Segment(WAIT_S, None)],) * 2, "the cube is falling"
-            shut = set()
-        else:
-            miss = self._reach_error(qpos, start, expert_state(env.physics), rot["right"]["pick_aligned"])
-            if miss > REACH_TOL:
-                x, y, z = scene.cube
-                return Plan("cannot", f"the cube at ({x:.2f}, {y:.2f}, {z:.2f}) is out of the right arm's reach: "
-                                      f"its best grasp misses by {miss * 100:.0f} cm")
-            stage, (r_segs, l_segs), why = "pick", self._pick(scene), "the cube lies on the table"
-            shut = set()
+        stage, why = self._stage(scene, qpos, start, expert_state(env.physics), rot["right"]["pick_aligned"])
+        if stage == "cannot":
+            return Plan(stage, why)
+        (right, left), shut = self._segments(stage, scene)
         here = {arm: Rotation.from_matrix(scene.sites[arm][1]) for arm in (0, 1)}
         rotations = {1: {**rot["right"], "here": lambda s: here[1]}, 0: {**rot["left"], "here": lambda s: here[0]}}
-        timelines = {1: ArmTimeline(r_segs, rotations[1]), 0: ArmTimeline(l_segs, rotations[0])}
-        # a gripper that holds the cube stays shut; any other starts where it is
+        timelines = {1: ArmTimeline(right, rotations[1]), 0: ArmTimeline(left, rotations[0])}
+        # a gripper on the cube stays shut; any other starts where it is
         commands = {arm: (scene.sites[arm][0], here[arm], CLOSED if arm in shut else
                           float(np.clip(scene.grippers[arm], CLOSED, OPEN))) for arm in (0, 1)}
         return Plan(stage, why, timelines, commands)
+
+    def _stage(self, scene: Scene, qpos: np.ndarray, start: np.ndarray, state: dict, pick) -> tuple[str, str]:
+        """The stage left and what was seen: `pick` is the script's pick_aligned rotation (the reach check)."""
+        if scene.cube[2] < OFF_TABLE_Z:
+            return "cannot", f"the cube is off the table: its centre is at z = {scene.cube[2]:.2f} m, below the table top"
+        if scene.right_holds and scene.left_coming:
+            return "handover", "both grippers are on the cube"
+        if scene.left_at_grasp:
+            return "finish", "the left gripper holds the cube"
+        if scene.right_holds:
+            return "carry", "the right gripper holds the cube in the air"
+        if not scene.on_table:
+            return "wait", "the cube is falling"
+        miss = self._reach_error(qpos, start, state, pick)
+        if miss > REACH_TOL:
+            x, y, z = scene.cube
+            return "cannot", (f"the cube at ({x:.2f}, {y:.2f}, {z:.2f}) is out of the right arm's reach: "
+                              f"its best grasp misses by {miss * 100:.0f} cm")
+        return "pick", "the cube lies on the table"
+
+    def _segments(self, stage: str, scene: Scene) -> tuple[tuple[list[Segment], list[Segment]], set[int]]:
+        """The right and left arms' segments for `stage`, and the arms whose grippers start shut (on the cube)."""
+        if stage == "handover":  # an open left gripper is still coming in: it grasps, then shuts
+            return self._handover(scene), {0, 1} if scene.closed(0) else {1}
+        if stage == "finish":
+            return self._finish(scene), {0}
+        if stage == "carry":
+            return self._carry(), {1}
+        if stage == "wait":
+            return ([Segment(WAIT_S, None)], [Segment(WAIT_S, None)]), set()
+        return self._pick(scene), set()
 
     def _reach_error(self, qpos: np.ndarray, start: np.ndarray, state: dict, pick) -> float:
         """How far the right grip site stays from the cube's grasp at best: the IK run to convergence from
@@ -203,11 +215,15 @@ class Expert:
         return best
 
     def _pick(self, scene: Scene) -> tuple[list[Segment], list[Segment]]:
+        """The right gripper opens while it rises clear of the cube (opens where it is if high enough; an
+        open one high enough sets off at once), then the script's pick where the cube lies, the carry and the handover. A left gripper
+        near the cube first lets go and backs off; otherwise it waits where it is until the script's left
+        arm would set off."""
         k = self.k
-        rise = scene.sites[1][0].copy()
-        rise[2] = max(rise[2], scene.cube[2] + RIGHT_GRASP[2] + CLEAR_Z)
-        right = [Segment(0.8 * k, _at(rise, "here", OPEN)), *pick_segments(k),
-                 Segment(1.5 * k, _at(MEET, "pick", CLOSED))]
+        here = scene.sites[1][0]
+        rise = np.r_[here[:2], max(here[2], scene.cube[2] + RIGHT_GRASP[2] + CLEAR_Z)]
+        clear = [] if rise[2] == here[2] and scene.grippers[1] >= CLOSED_BELOW else [Segment(0.8 * k, _at(rise, "here", OPEN))]
+        right = [*clear, *pick_segments(k), Segment(1.5 * k, _at(MEET, "pick", CLOSED))]
         t_meet = sum(s.duration for s in right)
         release, take = handover_segments(k)
         left: list[Segment] = []
@@ -218,6 +234,7 @@ class Expert:
         return right + release, [*left, Segment(wait, None), *take]
 
     def _carry(self) -> tuple[list[Segment], list[Segment]]:
+        """The script's carry to the middle and its handover."""
         k = self.k
         release, take = handover_segments(k)
         right = [Segment(1.5 * k, _at(MEET, "pick", CLOSED)), *release]
@@ -236,11 +253,12 @@ class Expert:
                     Segment(1.0 * k, _at(left_at + [-0.08, 0, 0.02], "here", CLOSED)), Segment(1.0 * k, None)]
         else:
             # The script's left gripper pushes the cube along the right grasp as it comes in and closes,
-            # its target following the pushed cube; it ends with its grip site about where the right
-            # one's is, 2.4 cm lower. From a grasp half done, following the cube shoves it out of the right
-            # gripper, so the expert steers by the right grip site, which holds still: in, then shut as
-            # the script's left gripper ends up.
-            approach, shut_at = right_at + LEFT_APPROACH, right_at + LEFT_SHUT
+            # its targets set from where the cube is when each segment starts. From a grasp half done the
+            # cube has been pushed already, and targets set from it shove it out of the right gripper:
+            # the expert sets them from the right grip site, which holds still, as the script's were
+            # relative to the cube seated there (measured on seeds 0, 3 and 5), at the cube's height.
+            base = np.array([right_at[0], right_at[1], scene.cube[2]])
+            approach, shut_at = base + LEFT_APPROACH, base + LEFT_SHUT
             hold = 2.5 * k  # the left grasps for 1.5 k and shuts by 2.1 k
             left = [Segment(1.5 * k, _at(approach, "side", OPEN)), Segment(0.6 * k, _at(shut_at, "side", CLOSED)),
                     *handover_segments(k)[1][3:]]
@@ -249,6 +267,7 @@ class Expert:
         return right, left
 
     def _finish(self, scene: Scene) -> tuple[list[Segment], list[Segment]]:
+        """The left gripper shuts and holds where it is; the right one opens, and backs off if it is near."""
         k = self.k
         right_at = scene.sites[1][0]
         right = [Segment(0.6 * k, _at(right_at, "here", OPEN))]
