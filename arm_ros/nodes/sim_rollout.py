@@ -32,7 +32,6 @@ from pathlib import Path
 import rclpy
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
 from builtin_interfaces.msg import Time
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -245,7 +244,7 @@ def main(args: list[str] | None = None) -> None:
         summary = run(node, declare(node, PARAMS))
         print(f"{summary['episode']}: {'success' if summary['success'] else 'failure'} ({summary['ended']}), "
               f"{len(summary['requests'])} requests, {len(summary['takeovers'])} takeovers, expert {summary['expert_s']:g} s")
-    except (ArmError, OSError, ValueError, ParameterException) as exc:  # as spin_node: one line, no traceback
+    except ArmError as exc:
         print(f"sim_rollout: {exc}", file=sys.stderr)
         sys.exit(1)
     finally:
