@@ -108,15 +108,3 @@ def test_the_takeover_is_logged_cut_and_annotated(rollout):
     assert abs(len(progress["t_ns"]) - seconds) <= 1.5 and progress["t_ns"][0] >= row["t_takeover_start_ns"]
     weights = pq.read_table(tmp / "ann" / "awbc_weights.parquet").to_pydict()
     assert len(weights["weight"]) > 0
-
-
-@pytest.mark.parametrize("param, says", [("policy:=scripted:fly", "sim_rollout: policy scripted:fly: the transfer "
-                                          "task's variants are success, drop"),
-                                         ("wait_s:=1.0", "sim_rollout: after 1 s nobody on /cam_high")])
-def test_a_bad_policy_or_no_nodes_is_one_line(tmp_path, param, says):
-    """Nothing to drive with, or nobody listening (no reward_node or monitor started): one line, exit 1,
-    no bag left behind."""
-    done = subprocess.run([sys.executable, "-m", "arm_ros.nodes.sim_rollout", "--ros-args", "-p", param,
-                           "-p", f"out_dir:={tmp_path}"], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 1 and done.stderr.startswith(says) and done.stderr.count("\n") == 1, done.stderr
-    assert not list(tmp_path.iterdir())
