@@ -3,9 +3,7 @@ policy is failing, and log the human's correction for annotation and AW-BC.
 
 Subscribes to ArmReward (`reward_topic`); the shared InterventionRules raise and clear requests.
 Publishes InterventionEvent on ~/events (request, clear, takeover start/end) and a latched
-std_msgs/Bool ~/intervention_needed (transient-local), and on ~/judged (builtin_interfaces/Time) the
-stamp of each ArmReward taken in, after what it caused: a driver in lockstep (sim_rollout) waits on it
-before it reads the request. A takeover is detected from a Bool
+std_msgs/Bool ~/intervention_needed (transient-local). A takeover is detected from a Bool
 teleop-active flag (`teleop_topic`) and/or motion of the preset's leader arms above
 `leader_threshold` rad within `leader_window_s`. Each request and takeover goes to the
 intervention log (`log_path`, Parquet), rewritten atomically as events happen; `arm cut` turns
@@ -18,7 +16,6 @@ from dataclasses import fields
 
 import numpy as np
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
-from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -82,7 +79,6 @@ class InterventionMonitor(Node):
         self.pub_events = self.create_publisher(InterventionEvent, "~/events", 10)
         self.pub_needed = self.create_publisher(Bool, "~/intervention_needed", latched)
         self.pub_needed.publish(Bool(data=False))
-        self.pub_judged = self.create_publisher(Time, "~/judged", 10)
         self.create_subscription(ArmReward, self.p["reward_topic"], self.on_reward, 10)
         if self.p["takeover_source"] in ("flag", "both"):
             self.create_subscription(Bool, self.p["teleop_topic"], self.on_flag, 10)
@@ -101,10 +97,6 @@ class InterventionMonitor(Node):
 
     # -- ARM ------------------------------------------------------------------------------------
     def on_reward(self, msg: ArmReward) -> None:
-        self.judge(msg)
-        self.pub_judged.publish(msg.header.stamp)
-
-    def judge(self, msg: ArmReward) -> None:
         t = stamp_ns(msg.header.stamp)
         self.last = (t, float(msg.progress), int(msg.advantage))
         if self.in_takeover:
