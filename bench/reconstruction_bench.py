@@ -9,7 +9,7 @@ the sim's physical progress on held-out sim episodes, for each `arm train --step
 
 The statistics are what `arm train` would store (`training.dataset.dataset_statistics` on TRAIN's
 episodes, their labels stripped to tri-state + success), applied to EVAL. Rows: overall, per task, by
-episode length (< 60 s, 60-120 s, > 120 s), successful and failed, by the stage in which a flaw
+episode length (< 60 s, 60-120 s, > 120 s, and >= 90 ticks), successful and failed, by the stage in which a flaw
 happened (long-horizon episodes), and the drift of the causal running progress (the live node's)
 before the completion anchor: its mean signed error against the physical progress.
 
@@ -87,6 +87,7 @@ def groups(e: Episode) -> list[str]:
     n = len(e.labels.progress)
     out = ["all", f"task: {e.task}", "length " + ("< 60 s" if n < 60 else "60-120 s" if n <= 120 else "> 120 s"),
            "successful" if e.labels.success else "failed"]
+    out += [">= 90 ticks"] if n >= 90 else []  # issue 22's long-horizon bar
     stage = flaw_stage(e)
     return out + ([f"flaw in stage {stage}"] if stage else [])
 
