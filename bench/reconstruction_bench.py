@@ -43,6 +43,7 @@ from arm_ros.pipeline.cache import encode_cached
 from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.training.config import STEP_SIZES
 from arm_ros.training.dataset import Episode, dataset_statistics, load_episodes
+from arm_ros.training.evaluate import labels_own_progress
 
 IMAGE_SIZE = (32, 24)  # the bench reads states and labels; frames are decoded small
 
@@ -103,20 +104,12 @@ def model_scores(engine: Engine, eval_eps: Sequence[Episode], preset, cache: Pat
     causal = annotate_episodes(engine, encoded, AnnotateOptions(mode="causal"))
     out = []
     for e, m, c in zip(eps, mimo, causal):
-        own = own_progress(e, engine.cfg)
+        own = labels_own_progress(e, engine.cfg)
         before = completion_from_labels(e.labels.labels, e.labels.success) < 0.5
         drift = float(np.mean(c.progress[before] - e.labels.progress[before])) if before.any() else None
         out.append((float(np.mean((m.progress - e.labels.progress) ** 2)), float(np.mean((m.progress - own) ** 2)),
                     drift))
     return out
-
-
-def own_progress(e: Episode, cfg: ModelConfig) -> np.ndarray:
-    """The labels' own reconstruction with `cfg`'s statistics for the episode's task."""
-    index = cfg.tasks.index(e.task)
-    ref, rho = cfg.task_statistics(index)
-    completion = completion_from_labels(e.labels.labels, e.labels.success)
-    return label_progress(e.labels.labels, completion, ref, rho, cfg.step_sizes(index).of(e.steps.state, e.steps.valid))
 
 
 def _mean(values: Sequence[float | None], fmt: str) -> str:

@@ -60,6 +60,15 @@ def _mse(errors: list[np.ndarray]) -> float:
     return float(np.concatenate(errors).mean()) if errors else float("nan")
 
 
+def labels_own_progress(e: Episode, cfg: ModelConfig) -> np.ndarray:
+    """The episode's labels put through the reconstruction with `cfg`'s statistics for its task (the
+    pooled ones for a task the model does not know): what a perfect model of those labels would give."""
+    completion = completion_from_labels(e.labels.labels, e.labels.success)
+    index = cfg.tasks.index(e.task) if e.task in cfg.tasks else None
+    ref, rho = cfg.task_statistics(index)
+    return label_progress(e.labels.labels, completion, ref, rho, cfg.step_sizes(index).of(e.steps.state, e.steps.valid))
+
+
 def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) -> dict:
     """One episode's squared progress errors (vs ground truth, vs the labels' own progress) and its
     labelled intervals' true and predicted classes (the interval (i, i+1]'s probabilities: probs[i+1])."""
@@ -68,11 +77,7 @@ def episode_errors(e: Episode, p: EpisodeAnnotation, cfg: ModelConfig | None) ->
     if e.labels.progress is not None:
         out["sq"] = (p.progress[ok] - e.labels.progress[ok]) ** 2
     if cfg is not None:
-        completion = completion_from_labels(e.labels.labels, e.labels.success)
-        index = cfg.tasks.index(e.task) if e.task in cfg.tasks else None
-        ref, rho = cfg.task_statistics(index)
-        own = label_progress(e.labels.labels, completion, ref, rho, cfg.step_sizes(index).of(e.steps.state, e.steps.valid))
-        out["sq_labels"] = (p.progress[ok] - own[ok]) ** 2
+        out["sq_labels"] = (p.progress[ok] - labels_own_progress(e, cfg)[ok]) ** 2
     t, probs = e.interval_target, p.probs[1:]
     mask = (t >= 0) & ~np.isnan(probs).any(1)
     return {**out, "y_true": t[mask], "y_pred": probs[mask].argmax(1)}
