@@ -33,6 +33,7 @@ setup(
             "reward_node = arm_ros.nodes.reward_node:main",
             "reward_lifecycle_node = arm_ros.nodes.reward_lifecycle:main",
             "intervention_monitor = arm_ros.nodes.intervention_monitor:main",
+            "sim_rollout = arm_ros.nodes.sim_rollout:main",
         ],
     },
 )

@@ -3,7 +3,12 @@ policy is failing, and log the human's correction for annotation and AW-BC.
 
 Subscribes to ArmReward (`reward_topic`); the shared InterventionRules raise and clear requests.
 Publishes InterventionEvent on ~/events (request, clear, takeover start/end) and a latched
-std_msgs/Bool ~/intervention_needed (transient-local). A takeover is detected from a Bool
+std_msgs/Bool ~/intervention_needed (transient-local). For a driver in lockstep (sim_rollout), two
+more, both transient-local: ~/judged (builtin_interfaces/Time), the stamp of each ArmReward taken in,
+after what it caused (the driver waits on it before it reads the request), and ~/reward_publishers
+(std_msgs/UInt32), how many ArmReward publishers this monitor has matched: a tick published before
+the match is lost to it, and the match can complete seconds after the graph shows it on a busy
+machine, so the driver starts once this is >= 1. A takeover is detected from a Bool
 teleop-active flag (`teleop_topic`) and/or motion of the preset's leader arms above
 `leader_threshold` rad within `leader_window_s`. Each request and takeover goes to the
 intervention log (`log_path`, Parquet), rewritten atomically as events happen; `arm cut` turns
@@ -16,6 +21,8 @@ from dataclasses import fields
 
 import numpy as np
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
+from builtin_interfaces.msg import Time
+from rclpy.event_handler import QoSSubscriptionMatchedInfo, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -24,7 +31,7 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, UInt32
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.intervention import (
@@ -79,7 +86,11 @@ class InterventionMonitor(Node):
         self.pub_events = self.create_publisher(InterventionEvent, "~/events", 10)
         self.pub_needed = self.create_publisher(Bool, "~/intervention_needed", latched)
         self.pub_needed.publish(Bool(data=False))
-        self.create_subscription(ArmReward, self.p["reward_topic"], self.on_reward, 10)
+        self.pub_judged = self.create_publisher(Time, "~/judged", latched)
+        self.pub_sources = self.create_publisher(UInt32, "~/reward_publishers", latched)
+        self.pub_sources.publish(UInt32(data=0))
+        self.create_subscription(ArmReward, self.p["reward_topic"], self.on_reward, 10, event_callbacks=
+                                 SubscriptionEventCallbacks(matched=self.on_reward_matched))
         if self.p["takeover_source"] in ("flag", "both"):
             self.create_subscription(Bool, self.p["teleop_topic"], self.on_flag, 10)
         self.leader: dict[str, deque[tuple[int, np.ndarray]]] = {}
@@ -97,6 +108,13 @@ class InterventionMonitor(Node):
 
     # -- ARM ------------------------------------------------------------------------------------
     def on_reward(self, msg: ArmReward) -> None:
+        self.judge(msg)
+        self.pub_judged.publish(msg.header.stamp)
+
+    def on_reward_matched(self, status: QoSSubscriptionMatchedInfo) -> None:
+        self.pub_sources.publish(UInt32(data=status.current_count))
+
+    def judge(self, msg: ArmReward) -> None:
         t = stamp_ns(msg.header.stamp)
         self.last = (t, float(msg.progress), int(msg.advantage))
         if self.in_takeover:

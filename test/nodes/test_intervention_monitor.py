@@ -137,6 +137,46 @@ def test_takeover_from_flag_is_logged_and_cut_into_a_fragment(rclpy_context, tmp
     assert progress["t_ns"][0] >= row["t_takeover_start_ns"]
 
 
+def test_a_lockstep_driver_sees_the_match_and_every_judged_stamp(rclpy_context, tmp_path, streams):
+    """~/reward_publishers counts the ArmReward publishers the monitor has matched (a driver starts on
+    it: a tick sent before the match is lost); ~/judged gives each taken-in stamp, latched, so a reader
+    that matched late still gets the latest."""
+    from builtin_interfaces.msg import Time
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import UInt32
+
+    from arm_ros.nodes.ros_msgs import to_ros_reward
+
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    h = Harness(rclpy_context, tmp_path)
+    try:
+        sources: list[int] = []
+        h.node.create_subscription(UInt32, "/intervention_monitor/reward_publishers", lambda m: sources.append(m.data),
+                                   latched)
+        assert spin_until(h.node, lambda: sources[-1:] == [1], 30), sources
+        judged: list[tuple[int, int]] = []
+        h.node.create_subscription(Time, "/intervention_monitor/judged", lambda t: judged.append((t.sec, t.nanosec)),
+                                   QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                                              reliability=ReliabilityPolicy.RELIABLE))
+        messages = streams["episode_0901_drop"][:3]
+        stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in messages]
+        for m in messages:
+            h.set_clock(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
+            h.reward.publish(to_ros_reward(m))
+        assert spin_until(h.node, lambda: judged[-1:] == stamps[-1:], 30), judged
+        assert judged == sorted(set(judged)) and set(judged) <= set(stamps), judged  # each once, in order
+        late: list[tuple[int, int]] = []
+        h.node.create_subscription(Time, "/intervention_monitor/judged", lambda t: late.append((t.sec, t.nanosec)),
+                                   latched)
+        assert spin_until(h.node, lambda: late == stamps[-1:], 30), late
+        second = h.node.create_publisher(type(to_ros_reward(messages[0])), "/reward_node/reward", 10)
+        assert spin_until(h.node, lambda: sources[-1:] == [2], 30), sources
+        h.node.destroy_publisher(second)
+        assert spin_until(h.node, lambda: sources[-1:] == [1], 30), sources
+    finally:
+        h.close()
+
+
 def test_takeover_from_leader_motion(rclpy_context, tmp_path):
     h = Harness(rclpy_context, tmp_path, "takeover_source:=leader")
     t0 = 1_700_000_000 * 10**9

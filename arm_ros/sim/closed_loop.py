@@ -1,0 +1,221 @@
+"""DAgger's closed loop in the transfer-cube sim, the physics side (issue 26): a policy drives, and when
+help is asked for the expert (arm_ros.sim.expert) takes over, for a bounded time or to the end, as a
+person at the leader arms would.
+
+What asks for help is a `Link` (arm_ros.nodes.sim_rollout's is ARM over DDS: the rollout published to
+reward_node, intervention_monitor's request read back). The link sees every control step before its
+action, with the leader arms' positions while the expert drives (its joint commands, `Takeover.leader`)
+and None while the policy does, and it says whether a request stands. The expert drives gym-aloha's
+env through a wrapper whose `step` passes each action to the link first, so `expert.take_over` runs
+unchanged and the link sees its steps as they happen.
+
+The policy is a chunk-policy checkpoint (arm_ros.sim.policy, executed as rollout.rollout does) or, for
+tests and demos, `scripted:VARIANT`: the scripted operator's variant played as the policy's commands
+(`scripted:drop` drops the cube and never picks it up: it regresses, and help is needed).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from arm_ros.core.errors import ArmError
+from arm_ros.sim import transfer
+from arm_ros.sim.script import VARIANTS
+from arm_ros.sim.expert import SimEpisode, take_over
+from arm_ros.sim.record import EpisodeSpec, _action, pose_vector, reset_env, start_episode
+from arm_ros.sim.rollout import DONE_HOLD_S, ChunkExecutor, command_action
+
+SCRIPTED = "scripted:"  # the policy parameter's prefix for a scripted variant
+ENDS = ("cannot", "gave_up")  # takeover outcomes after which nobody can finish the task: the rollout ends
+
+
+class Link(Protocol):
+    """What the loop reports each control step to, and asks whether help is requested."""
+
+    def step(self, step: int, env, qpos: np.ndarray, leader: np.ndarray | None) -> None:
+        """Control step `step` is about to act from state `env` (`qpos` its physics qpos); `leader` is the
+        expert's 14-D joint action (the leader arms' positions) while it drives, else None."""
+
+    @property
+    def requested(self) -> bool:
+        """Whether a request for help stands (as of the link's latest look)."""
+
+    @property
+    def takeover_open(self) -> bool:
+        """Whether the watcher has seen a takeover start that it has not seen end."""
+
+
+class ScriptedPolicy:
+    """The scripted operator's timelines (arm_ros.sim.script) as the policy: past their end they hold."""
+
+    def __init__(self, timelines: dict, commands: dict) -> None:
+        self.timelines, self.commands = timelines, commands
+
+    def act(self, episode: SimEpisode, step: int) -> np.ndarray:
+        physics = episode.env.physics
+        return _action(self.timelines, self.commands, episode.ik, physics.data.qpos.copy(), transfer.state(physics),
+                       step * episode.dt)
+
+
+class CheckpointPolicy:
+    """A chunk policy executed as rollout.rollout executes it (privileged state, IK to joints)."""
+
+    def __init__(self, policy, replan: int = 5, ensemble: bool = False) -> None:
+        self.executor = ChunkExecutor(policy, replan, ensemble)
+
+    def act(self, episode: SimEpisode, step: int) -> np.ndarray:
+        from arm_ros.sim.policy import observation
+
+        env, ik = episode.env, episode.ik
+        physics = env.physics
+        qpos = physics.data.qpos.copy()
+        ee = np.concatenate([pose_vector(*ik.site_pose(qpos, arm)) for arm in (0, 1)])
+        obs = observation(env.task.get_qpos(physics), ee, physics.named.data.qpos[transfer.OBJECT_JOINT].copy(),
+                          step * episode.dt)
+        return command_action(ik, qpos, self.executor(step, obs))
+
+
+def start(policy: str, seed: int, slowdown: float = 1.0, rig: str = "default", replan: int = 5,
+          ensemble: bool = False) -> tuple[SimEpisode, ScriptedPolicy | CheckpointPolicy]:
+    """The episode from seed's cube pose and its policy: `scripted:VARIANT` or a checkpoint path."""
+    if policy.startswith(SCRIPTED):
+        variant = policy.removeprefix(SCRIPTED)
+        if variant not in VARIANTS:
+            raise ArmError(f"policy {policy}: the transfer task's variants are {', '.join(VARIANTS)}")
+        env, dt, ik, timelines, commands, _ = start_episode(
+            EpisodeSpec(name="rollout", seed=seed, variant=variant, slowdown=slowdown, rig=rig))
+        return SimEpisode(env, dt, ik), ScriptedPolicy(timelines, commands)
+    from pathlib import Path
+
+    from arm_ros.sim.policy import load_policy
+
+    if not Path(policy).is_file():
+        raise ArmError(f"policy {policy}: no such checkpoint (or give scripted:VARIANT)")
+    env, dt, ik = reset_env(rig, seed)
+    return SimEpisode(env, dt, ik), CheckpointPolicy(load_policy(policy), replan, ensemble)
+
+
+class _Relayed:
+    """gym-aloha's env, each `step` reported to `before(action)` first (the expert drives through it)."""
+
+    def __init__(self, env, before) -> None:
+        self._env, self._before = env, before
+
+    def __getattr__(self, name: str):
+        return getattr(self._env, name)
+
+    def step(self, action: np.ndarray):
+        self._before(action)
+        return self._env.step(action)
+
+
+@dataclass
+class TakeoverRun:
+    """One expert takeover: sim seconds from the episode's start, its outcome and why, the plans' stages."""
+
+    start_s: float
+    end_s: float
+    outcome: str
+    reason: str
+    stages: list[str]
+
+
+@dataclass
+class LoopResult:
+    """The rollout: success by the sim's truth (its dense progress ends at 1), the progress at every
+    1 Hz tick, the takeovers and the expert's seconds, the control steps and why it ended."""
+
+    success: bool
+    progress: list[float]
+    takeovers: list[TakeoverRun] = field(default_factory=list)
+    steps: int = 0
+    ended: str = ""
+
+    @property
+    def expert_s(self) -> float:
+        return round(sum(t.end_s - t.start_s for t in self.takeovers), 3)
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "expert_s": self.expert_s}
+
+
+class ClosedLoop:
+    """One rollout: the policy drives until the link asks for help, the expert drives for `takeover_s`
+    (0: to the end), the policy again, ... until the task has been done for rollout.DONE_HOLD_S, the
+    expert cannot go on, or `max_s` passed; then, while the watcher's takeover is still open, the arms
+    hold for up to `settle_s` so that it sees the end (a leader takeover ends after the arms stop)."""
+
+    def __init__(self, episode: SimEpisode, policy, link: Link, max_s: float, takeover_s: float = 0.0,
+                 slowdown: float = 1.0, settle_s: float = 3.0) -> None:
+        self.episode, self.policy, self.link = episode, policy, link
+        self.max_s, self.takeover_s, self.slowdown, self.settle_s = max_s, takeover_s, slowdown, settle_s
+        self.expert_driving, self.sampled = False, False
+        self.last_action: np.ndarray | None = None
+        self.env = _Relayed(episode.env, self._before)
+        self.expert_episode = SimEpisode(self.env, episode.dt, episode.ik, episode.truth)  # one truth, one clock
+
+    def _before(self, action: np.ndarray) -> None:
+        """Every control step, before its action: the state sampled last, to the link."""
+        env = self.episode.env
+        self.link.step(self.episode.steps - 1, env, env.physics.data.qpos.copy(), action if self.expert_driving else None)
+        self.last_action, self.sampled = action, False
+
+    def _observe(self) -> tuple[bool, bool, bool]:
+        """The truth sampled at the current state (once: take_over samples the state it leaves)."""
+        if not self.sampled:
+            self.episode.observe()
+            self.sampled = True
+        return self.episode.truth["flags"][-1]
+
+    def run(self) -> LoopResult:
+        dt, n = self.episode.dt, round(self.max_s / self.episode.dt)
+        takeovers: list[TakeoverRun] = []
+        done_run, ended = 0, f"max_s ({self.max_s:g} s) passed"
+        while self.episode.steps < n:
+            if self.link.requested:
+                run = self._take_over(n)
+                takeovers.append(run)
+                if run.outcome == "success" or run.outcome in ENDS:
+                    ended = f"the expert's takeover ended: {run.outcome} ({run.reason})"
+                    break
+                continue
+            left, right, table = self._observe()
+            done_run = done_run + 1 if left and not right and not table else 0
+            if done_run * dt >= DONE_HOLD_S:
+                ended = "the policy did the task"
+                break
+            self.env.step(self.policy.act(self.episode, self.episode.steps - 1))
+        self._settle()
+        self._observe()
+        progress = self.episode.progress()
+        ticks = progress[:: round(1 / dt)]
+        return LoopResult(bool(progress[-1] >= 1.0), [round(float(p), 4) for p in ticks], takeovers,
+                          self.episode.steps, ended)
+
+    def _take_over(self, n: int) -> TakeoverRun:
+        """The expert drives from here for takeover_s (or to the end of max_s)."""
+        if self.sampled:  # take_over samples the state it starts from: not twice (after a takeover, again)
+            for samples in self.episode.truth.values():
+                samples.pop()
+        dt, first = self.episode.dt, self.episode.steps
+        left_s = (n - first) * dt
+        self.expert_driving = True
+        try:
+            t = take_over(self.expert_episode, min(self.takeover_s, left_s) if self.takeover_s else left_s,
+                          self.slowdown)
+        finally:
+            self.expert_driving = False
+        self.sampled = True  # every way out of take_over samples the state first
+        return TakeoverRun(round(first * dt, 3), round((first + len(t.actions)) * dt, 3), t.outcome, t.reason, t.stages)
+
+    def _settle(self) -> None:
+        """Hold the last action while the watcher's takeover is open, up to settle_s."""
+        if self.last_action is None:
+            return
+        for _ in range(round(self.settle_s / self.episode.dt)):
+            if not self.link.takeover_open:
+                return
+            self._observe()
+            self.env.step(self.last_action)

@@ -1,0 +1,71 @@
+"""The closed loop's physics side (arm_ros.sim.closed_loop), physics only: bounded takeovers hand the
+arms back to the policy, the watcher sees every control step once, in order, with the leader arms only
+while the expert drives, and a chunk-policy checkpoint drives as well as a scripted variant. (Over DDS,
+with the real nodes: test/nodes/test_sim_rollout.py.)"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arm_ros.core.errors import ArmError
+from arm_ros.sim.closed_loop import ClosedLoop, start
+from arm_ros.sim.policy import ACT_DIM, OBS_DIM, ChunkDataset, PolicyConfig, make_policy, save_policy
+
+
+class AskAt:
+    """A watcher that asks for help at given sim seconds, until the expert's first step answers it."""
+
+    def __init__(self, dt: float, ask_s: list[float]) -> None:
+        self.dt, self.asks = dt, list(ask_s)
+        self.steps: list[int] = []
+        self.leader: list[bool] = []
+
+    def step(self, step: int, env, qpos: np.ndarray, leader: np.ndarray | None) -> None:
+        if leader is not None and self.requested:
+            self.asks.pop(0)
+        self.steps.append(step)
+        self.leader.append(leader is not None)
+
+    @property
+    def requested(self) -> bool:
+        return bool(self.asks and self.steps and self.steps[-1] * self.dt >= self.asks[0] - 1e-9)
+
+    @property
+    def takeover_open(self) -> bool:
+        return False
+
+
+def runs(flags: list[bool]) -> list[tuple[int, int]]:
+    """[first, end) of each run of True."""
+    edges = np.flatnonzero(np.diff(np.r_[0, np.array(flags, int), 0]))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+def test_bounded_takeovers_hand_back_to_the_policy():
+    episode, policy = start("scripted:drop", 3)
+    link = AskAt(episode.dt, [6.5, 9.5])
+    result = ClosedLoop(episode, policy, link, max_s=12.0, takeover_s=2.0).run()
+    assert [(t.start_s, t.end_s, t.outcome) for t in result.takeovers] == [(6.52, 8.52, "timeout"), (9.52, 11.52, "timeout")]
+    assert result.expert_s == pytest.approx(4.0) and result.ended == "max_s (12 s) passed"
+    assert link.steps == list(range(len(link.steps))), "every control step once, in order"
+    assert len(episode.truth["flags"]) == result.steps == len(link.steps) + 1  # one sample per step, and the last
+    assert runs(link.leader) == [(326, 426), (476, 576)], "the leader arms move while the expert drives, only"
+
+
+def test_a_checkpoint_policy_drives_before_and_after_the_expert(tmp_path):
+    rng = np.random.default_rng(0)
+    data = ChunkDataset(rng.normal(size=(64, OBS_DIM)).astype(np.float32),
+                        rng.normal(size=(64, 5, ACT_DIM)).astype(np.float32), np.ones(64, np.float32), np.zeros(64))
+    path = save_policy(make_policy(data, PolicyConfig(horizon=5, hidden=16, layers=1)), tmp_path / "policy.pt")
+    episode, policy = start(str(path), 1000)
+    link = AskAt(episode.dt, [0.3])
+    result = ClosedLoop(episode, policy, link, max_s=1.0, takeover_s=0.3).run()
+    assert [(t.start_s, t.end_s) for t in result.takeovers] == [(0.32, 0.62)]
+    assert runs(link.leader) == [(16, 31)] and len(link.steps) == 50
+
+
+@pytest.mark.parametrize("policy, says", [("scripted:fly", "variants are success, drop"),
+                                          ("missing.pt", "no such checkpoint")])
+def test_a_policy_that_is_not_one_is_refused_in_one_line(policy, says):
+    with pytest.raises(ArmError, match=says):
+        start(policy, 0)
