@@ -16,10 +16,17 @@ person's reaction time (more than reward_node's latency, else its tick can never
 never runs faster than `realtime_factor` times the wall clock: faster, the nodes' receive times (the
 sim clock less the wall time a message waited) would run ahead of the stamps.
 
+TRIGGER: what starts a takeover is the monitor's request (`trigger:=monitor`), or, for the DAgger
+benchmark's comparison rows, the sim's truth (`truth`), moments fixed in advance (`at:T1,T2,...`) or
+nothing (`none`: ARM judges the policy, nobody takes over); the
+nodes run and judge the same either way, and the monitor logs each takeover from the leader arms.
+`budget_s` caps the expert seconds of the rollout.
+
 Writes `<out_dir>/<episode>` (rosbag2 MCAP, everything published but /clock: `arm cut` with the
 monitor's log cuts the takeovers from it) and `<episode>.rollout.json` (success by the sim's truth,
 the 1 Hz truth progress, the takeovers in sim seconds, the expert's seconds, the monitor's requests
-and events, the ticks seen).
+and events, the ticks seen) and, with `policy_data`, `<episode>.policy.npz` (every control step as
+the recorder's policy sidecar, with who drove: the expert's steps are the DAgger round's new samples).
 
     python -m arm_ros.nodes.sim_rollout --ros-args -p policy:=scripted:drop -p seed:=3 -p out_dir:=rollouts
 """
@@ -50,8 +57,8 @@ from arm_ros.io.writer import BagWriter, joint_state_msg
 from arm_ros.nodes.params import Param, declare, help_text
 from arm_ros.nodes.player import MATCH_SETTLE_S
 from arm_ros.nodes.ros_env import configure_dds
-from arm_ros.sim.closed_loop import ClosedLoop, start
-from arm_ros.sim.record import JOINT_NAMES, START_NS, EpisodeSpec, _write_frames, _write_joints
+from arm_ros.sim.closed_loop import AtTimes, ClosedLoop, LinkTrigger, Trigger, TruthFalls, start
+from arm_ros.sim.record import JOINT_NAMES, START_NS, EpisodeSpec, write_frames, write_joints
 from arm_ros.sim.tasks import get_task
 
 DRAIN_CALLBACKS = 20  # after ~/judged, this many callbacks taken without waiting (one each; none ready: no wait)
@@ -65,6 +72,12 @@ PARAMS = [
     Param("rig", "default", "camera placement (arm_ros.sim.scene.RIGS)"),
     Param("max_s", 40.0, "s of sim time at most", 1.0, 3600.0),
     Param("takeover_s", 0.0, "s the expert drives per takeover; 0 = to the end", 0.0, 3600.0),
+    Param("trigger", "monitor", "what starts a takeover: monitor (the intervention monitor's request), truth "
+          "(the sim's true progress fell over the last second: the oracle), none (ARM judges, nobody takes over) or "
+          "at:T1,T2,... (at these sim seconds)"),
+    Param("budget_s", 86400.0, "expert seconds the rollout's takeovers may use in all", 0.0, 86400.0),
+    Param("policy_data", False, "also write <episode>.policy.npz: every control step's state, command, action, "
+          "who drove (expert) and true progress, as `arm sim record --policy-data` does"),
     Param("settle_s", 3.0, "s the arms hold at the end while the monitor's takeover is still open", 0.0, 60.0),
     Param("camera_hz", 10.0, "camera frame rate (sim time)", 0.5, 50.0),
     Param("width", 320, "image width", 16, 4096),
@@ -174,10 +187,10 @@ class DdsLink:
         clock = Clock()
         clock.clock.sec, clock.clock.nanosec = t_ns // NS, t_ns % NS
         self.clock.publish(clock)
-        _write_joints(self, self.preset, env, qpos, t_ns)
+        write_joints(self, self.preset, env, qpos, t_ns)
         if step * self.dt >= self.next_frame_s - 1e-9:
             self.next_frame_s += 1 / self.p["camera_hz"]
-            _write_frames(self, self.preset, env.physics, self.spec, t_ns)
+            write_frames(self, self.preset, env.physics, self.spec, t_ns)
         if leader is not None:
             for arm, topic in enumerate(self.preset.leader):
                 self.write(topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES[:7], leader[7 * arm: 7 * arm + 7]))
@@ -229,16 +242,37 @@ class DdsLink:
                 "ticks": [sim_s(t) for t in self.judged]}
 
 
+def trigger(spec: str, reaction_s: float) -> Trigger:
+    """The `trigger` parameter as a closed_loop Trigger."""
+    if spec == "monitor":
+        return LinkTrigger()
+    if spec == "truth":
+        return TruthFalls(reaction_s)
+    if spec == "none":
+        return AtTimes([])
+    if spec.startswith("at:"):
+        try:
+            return AtTimes(sorted(float(t) for t in spec.removeprefix("at:").split(",") if t.strip()))
+        except ValueError:
+            pass
+    raise ArmError(f"trigger {spec!r}: give monitor, truth, none or at:T1,T2,... (sim seconds)")
+
+
 def run(node: Node, p: dict) -> dict:
     """The rollout: bag, lockstep, summary."""
     out = Path(p["out_dir"])
-    out.mkdir(parents=True, exist_ok=True)
+    when = trigger(p["trigger"], p["reaction_s"])
     episode, policy = start(p["policy"], p["seed"], p["slowdown"], p["rig"], p["replan"], p["ensemble"])
+    out.mkdir(parents=True, exist_ok=True)
     with BagWriter(out / p["episode"], "mcap", custom_data={"task": get_task("transfer").instruction}) as bag:
         link = DdsLink(node, p, bag, episode.dt)
         link.wait_for_nodes()
-        result = ClosedLoop(episode, policy, link, p["max_s"], p["takeover_s"], p["slowdown"], p["settle_s"]).run()
-    summary = {"episode": p["episode"], "policy": p["policy"], "seed": p["seed"], **result.as_dict(), **link.summary()}
+        result = ClosedLoop(episode, policy, link, p["max_s"], p["takeover_s"], p["slowdown"], p["settle_s"], when,
+                            p["budget_s"]).run()
+    if p["policy_data"]:
+        result.write_policy_data(out / f"{p['episode']}.policy.npz", p["seed"], episode.dt)
+    summary = {"episode": p["episode"], "policy": p["policy"], "seed": p["seed"], "trigger": p["trigger"],
+               **result.as_dict(), **link.summary()}
     write_json(out / f"{p['episode']}.rollout.json", summary)
     return summary
 

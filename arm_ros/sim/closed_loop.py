@@ -9,22 +9,42 @@ and None while the policy does, and it says whether a request stands. The expert
 env through a wrapper whose `step` passes each action to the link first, so `expert.take_over` runs
 unchanged and the link sees its steps as they happen.
 
+What starts a takeover is a `Trigger`, asked at every control step while the policy drives: the link's
+request (ARM's monitor), moments fixed in advance (`AtTimes`: the DAgger benchmark's random trigger), or
+the sim's truth (`TruthFalls`: the oracle, a takeover when the true progress fell over the last second).
+A budget of expert seconds bounds what the takeovers of one rollout may use, whatever asks.
+
 The policy is a chunk-policy checkpoint (arm_ros.sim.policy, executed as rollout.rollout does) or, for
 tests and demos, `scripted:VARIANT`: the scripted operator's variant played as the policy's commands
 (`scripted:drop` drops the cube and never picks it up: it regresses, and help is needed).
+
+Every control step is kept as the recorder's policy sidecar keeps it (`LoopResult.rows`: the state
+seen, the 20-D command and the joint action taken, and who drove), so the expert's steps of a takeover
+become training samples for the next DAgger round.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from arm_ros.core.errors import ArmError
+from arm_ros.core.labels import labels_from_progress
 from arm_ros.sim import transfer
 from arm_ros.sim.script import VARIANTS
 from arm_ros.sim.expert import SimEpisode, take_over
-from arm_ros.sim.record import EpisodeSpec, _action, pose_vector, reset_env, start_episode
+from arm_ros.sim.record import (
+    POLICY_FIELDS,
+    EpisodeSpec,
+    command_vector,
+    pose_vector,
+    reset_env,
+    start_episode,
+    timeline_action,
+    write_policy_data,
+)
 from arm_ros.sim.rollout import DONE_HOLD_S, ChunkExecutor, command_action
 
 SCRIPTED = "scripted:"  # the policy parameter's prefix for a scripted variant
@@ -53,10 +73,12 @@ class ScriptedPolicy:
     def __init__(self, timelines: dict, commands: dict) -> None:
         self.timelines, self.commands = timelines, commands
 
-    def act(self, episode: SimEpisode, step: int) -> np.ndarray:
+    def act(self, episode: SimEpisode, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(command, joint action) at control step `step`."""
         physics = episode.env.physics
-        return _action(self.timelines, self.commands, episode.ik, physics.data.qpos.copy(), transfer.state(physics),
-                       step * episode.dt)
+        action = timeline_action(self.timelines, self.commands, episode.ik, physics.data.qpos.copy(), transfer.state(physics),
+                         step * episode.dt)
+        return command_vector(self.commands), action
 
 
 class CheckpointPolicy:
@@ -65,16 +87,75 @@ class CheckpointPolicy:
     def __init__(self, policy, replan: int = 5, ensemble: bool = False) -> None:
         self.executor = ChunkExecutor(policy, replan, ensemble)
 
-    def act(self, episode: SimEpisode, step: int) -> np.ndarray:
+    def act(self, episode: SimEpisode, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(command, joint action) at control step `step`."""
         from arm_ros.sim.policy import observation
 
-        env, ik = episode.env, episode.ik
-        physics = env.physics
-        qpos = physics.data.qpos.copy()
-        ee = np.concatenate([pose_vector(*ik.site_pose(qpos, arm)) for arm in (0, 1)])
-        obs = observation(env.task.get_qpos(physics), ee, physics.named.data.qpos[transfer.OBJECT_JOINT].copy(),
-                          step * episode.dt)
-        return command_action(ik, qpos, self.executor(step, obs))
+        state = policy_state(episode)
+        obs = observation(state["qpos"], state["ee"], state["cube"], step * episode.dt)
+        command = self.executor(step, obs)
+        return command, command_action(episode.ik, episode.env.physics.data.qpos.copy(), command)
+
+    def reset(self) -> None:
+        """After a takeover: chunks predicted before it are not averaged into the policy's next steps."""
+        self.executor.chunks = []
+
+
+def policy_state(episode: SimEpisode) -> dict[str, np.ndarray]:
+    """What the policy sees now, as the recorder's policy sidecar stores it: gym-aloha's 14-D qpos, both
+    grip sites' pose_vector (18) and the cube's pose (7)."""
+    env, ik = episode.env, episode.ik
+    physics = env.physics
+    qpos = physics.data.qpos.copy()
+    return {"qpos": env.task.get_qpos(physics), "ee": np.concatenate([pose_vector(*ik.site_pose(qpos, arm)) for arm in (0, 1)]),
+            "cube": physics.named.data.qpos[transfer.OBJECT_JOINT].copy()}
+
+
+class Trigger(Protocol):
+    """Whether the expert should take over now (asked at every control step while the policy drives)."""
+
+    def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
+        """At sim time t_s (the control step about to act)."""
+
+
+class LinkTrigger:
+    """The link's request: ARM's intervention monitor, over DDS in sim_rollout."""
+
+    def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
+        return loop.link.requested
+
+
+@dataclass
+class AtTimes:
+    """At moments fixed in advance (sim seconds); one that comes while the expert drives fires as soon
+    as the policy has the arms again, so every moment costs a takeover."""
+
+    times: list[float]
+
+    def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
+        due = [t for t in self.times if t <= t_s + 1e-9]
+        self.times = [t for t in self.times if t > t_s + 1e-9]
+        return bool(due)
+
+
+@dataclass
+class TruthFalls:
+    """The oracle: at `reaction_s` past each 1 Hz tick, a takeover when the sim's true progress fell over
+    the second before it (the labelling rule's -1: it dropped by more than the label threshold)."""
+
+    reaction_s: float = 0.5
+    next_tick: int = 1
+
+    def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
+        if t_s < self.next_tick + self.reaction_s - 1e-9:
+            return False
+        tick = self.next_tick
+        self.next_tick = int(np.floor(t_s - self.reaction_s + 1e-9)) + 1
+        per_s = round(1 / loop.episode.dt)
+        progress = loop.episode.progress()
+        if len(progress) <= tick * per_s:
+            return False
+        return bool(labels_from_progress(progress[[(tick - 1) * per_s, tick * per_s]])[0] == -1)
 
 
 def start(policy: str, seed: int, slowdown: float = 1.0, rig: str = "default", replan: int = 5,
@@ -125,20 +206,32 @@ class TakeoverRun:
 @dataclass
 class LoopResult:
     """The rollout: success by the sim's truth (its dense progress ends at 1), the progress at every
-    1 Hz tick, the takeovers and the expert's seconds, the control steps and why it ended."""
+    1 Hz tick, the takeovers and the expert's seconds, the control steps and why it ended; `rows` and
+    `dense` are every control step's policy-sidecar row and true progress (not in as_dict)."""
 
     success: bool
     progress: list[float]
     takeovers: list[TakeoverRun] = field(default_factory=list)
     steps: int = 0
     ended: str = ""
+    rows: dict[str, list] = field(default_factory=dict, repr=False)
+    dense: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     @property
     def expert_s(self) -> float:
         return round(sum(t.end_s - t.start_s for t in self.takeovers), 3)
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "expert_s": self.expert_s}
+        d = {k: v for k, v in asdict(self).items() if k not in ("rows", "dense")}
+        return {**d, "expert_s": self.expert_s}
+
+    def write_policy_data(self, path: str | Path, seed: int, dt: float) -> Path:
+        """`<episode>.policy.npz` as the recorder writes it (arm_ros.sim.record.write_policy_data, variant
+        "rollout"), with `expert` (1 where the expert drove that step): `arm_ros.sim.policy.load_demos`
+        reads it, and a takeover's steps sliced out of it are a demo of the expert's correction."""
+        write_policy_data(Path(path), EpisodeSpec(name=Path(path).name, seed=seed, variant="rollout"), dt,
+                          self.rows, self.dense)
+        return Path(path)
 
 
 class ClosedLoop:
@@ -148,19 +241,33 @@ class ClosedLoop:
     hold for up to `settle_s` so that it sees the end (a leader takeover ends after the arms stop)."""
 
     def __init__(self, episode: SimEpisode, policy, link: Link, max_s: float, takeover_s: float = 0.0,
-                 slowdown: float = 1.0, settle_s: float = 3.0) -> None:
+                 slowdown: float = 1.0, settle_s: float = 3.0, trigger: Trigger | None = None,
+                 budget_s: float = float("inf")) -> None:
         self.episode, self.policy, self.link = episode, policy, link
         self.max_s, self.takeover_s, self.slowdown, self.settle_s = max_s, takeover_s, slowdown, settle_s
+        self.trigger, self.budget_s = trigger or LinkTrigger(), budget_s
         self.expert_driving, self.sampled = False, False
         self.last_action: np.ndarray | None = None
+        self.command: np.ndarray | None = None  # the policy's command for the step about to act
+        self.rows: dict[str, list] = {k: [] for k in (*POLICY_FIELDS, "expert")}
         self.env = _Relayed(episode.env, self._before)
         self.expert_episode = SimEpisode(self.env, episode.dt, episode.ik, episode.truth)  # one truth, one clock
 
     def _before(self, action: np.ndarray) -> None:
-        """Every control step, before its action: the state sampled last, to the link."""
+        """Every control step, before its action: the state sampled last, to the link and to the rows
+        (the expert's command is filled in when its takeover returns)."""
         env = self.episode.env
         self.link.step(self.episode.steps - 1, env, env.physics.data.qpos.copy(), action if self.expert_driving else None)
+        self._row(None if self.expert_driving else self.command, action)
         self.last_action, self.sampled = action, False
+
+    def _row(self, command: np.ndarray | None, action: np.ndarray | None) -> None:
+        for key, v in policy_state(self.episode).items():
+            self.rows[key].append(v)
+        if action is not None:
+            self.rows["command"].append(command)
+            self.rows["action"].append(action)
+        self.rows["expert"].append(float(self.expert_driving))
 
     def _observe(self) -> tuple[bool, bool, bool]:
         """The truth sampled at the current state (once: take_over samples the state it leaves)."""
@@ -174,7 +281,8 @@ class ClosedLoop:
         takeovers: list[TakeoverRun] = []
         done_run, ended = 0, f"max_s ({self.max_s:g} s) passed"
         while self.episode.steps < n:
-            if self.link.requested:
+            t_s = (self.episode.steps - (1 if self.sampled else 0)) * dt
+            if self.budget_left() >= dt and self.trigger.wants(self, t_s):
                 run = self._take_over(n)
                 takeovers.append(run)
                 if run.outcome == "success" or run.outcome in ENDS:
@@ -186,13 +294,19 @@ class ClosedLoop:
             if done_run * dt >= DONE_HOLD_S:
                 ended = "the policy did the task"
                 break
-            self.env.step(self.policy.act(self.episode, self.episode.steps - 1))
+            self.command, action = self.policy.act(self.episode, self.episode.steps - 1)
+            self.env.step(action)
         self._settle()
         self._observe()
+        self._row(None, None)  # the state the last action left, as the recorder's sidecar ends
         progress = self.episode.progress()
         ticks = progress[:: round(1 / dt)]
         return LoopResult(bool(progress[-1] >= 1.0), [round(float(p), 4) for p in ticks], takeovers,
-                          self.episode.steps, ended)
+                          self.episode.steps, ended, self.rows, progress)
+
+    def budget_left(self) -> float:
+        """Expert seconds this rollout may still use."""
+        return self.budget_s - float(np.sum(self.rows["expert"])) * self.episode.dt
 
     def _take_over(self, n: int) -> TakeoverRun:
         """The expert drives from here for takeover_s (or to the end of max_s)."""
@@ -200,14 +314,19 @@ class ClosedLoop:
             for samples in self.episode.truth.values():
                 samples.pop()
         dt, first = self.episode.dt, self.episode.steps
-        left_s = (n - first) * dt
+        limit = min((n - first) * dt, self.budget_left(), self.takeover_s or float("inf"))
         self.expert_driving = True
         try:
-            t = take_over(self.expert_episode, min(self.takeover_s, left_s) if self.takeover_s else left_s,
-                          self.slowdown)
+            t = take_over(self.expert_episode, limit, self.slowdown)
         finally:
             self.expert_driving = False
         self.sampled = True  # every way out of take_over samples the state first
+        for i, command in enumerate(t.commands):
+            self.rows["command"][first + i] = command
+        if len(t.commands):
+            self.command = t.commands[-1]  # what the arms hold if the rollout settles now
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
         return TakeoverRun(round(first * dt, 3), round((first + len(t.actions)) * dt, 3), t.outcome, t.reason, t.stages)
 
     def _settle(self) -> None:

@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from arm_ros.sim import transfer
 from arm_ros.sim.ik import ARM_QPOS, ArmIK
 from arm_ros.sim.long_horizon import face_yaw
-from arm_ros.sim.record import EpisodeSpec, _action, command_vector, start_episode
+from arm_ros.sim.record import EpisodeSpec, timeline_action, command_vector, start_episode
 from arm_ros.sim.rollout import DONE_HOLD_S
 from arm_ros.sim.script import (
     CLOSED,
@@ -40,7 +40,7 @@ from arm_ros.sim.script import (
     RIGHT_GRASP,
     ArmTimeline,
     Segment,
-    _at,
+    fixed_target,
     handover_segments,
     pick_segments,
 )
@@ -222,14 +222,14 @@ class Expert:
         k = self.k
         here = scene.sites[1][0]
         rise = np.r_[here[:2], max(here[2], scene.cube[2] + RIGHT_GRASP[2] + CLEAR_Z)]
-        clear = [] if rise[2] == here[2] and scene.grippers[1] >= CLOSED_BELOW else [Segment(0.8 * k, _at(rise, "here", OPEN))]
-        right = [*clear, *pick_segments(k), Segment(1.5 * k, _at(MEET, "pick", CLOSED))]
+        clear = [] if rise[2] == here[2] and scene.grippers[1] >= CLOSED_BELOW else [Segment(0.8 * k, fixed_target(rise, "here", OPEN))]
+        right = [*clear, *pick_segments(k), Segment(1.5 * k, fixed_target(MEET, "pick", CLOSED))]
         t_meet = sum(s.duration for s in right)
         release, take = handover_segments(k)
         left: list[Segment] = []
         if scene.near(0):  # the left gripper on the cube: let go and back off first
             here = scene.sites[0][0]
-            left = [Segment(0.6 * k, _at(here, "here", OPEN)), Segment(1.0 * k, _at(here + [-0.08, 0, 0.08], "here", OPEN))]
+            left = [Segment(0.6 * k, fixed_target(here, "here", OPEN)), Segment(1.0 * k, fixed_target(here + [-0.08, 0, 0.08], "here", OPEN))]
         wait = max(0.0, t_meet - LEFT_LEAD * k - sum(s.duration for s in left))
         return right + release, [*left, Segment(wait, None), *take]
 
@@ -237,7 +237,7 @@ class Expert:
         """The script's carry to the middle and its handover."""
         k = self.k
         release, take = handover_segments(k)
-        right = [Segment(1.5 * k, _at(MEET, "pick", CLOSED)), *release]
+        right = [Segment(1.5 * k, fixed_target(MEET, "pick", CLOSED)), *release]
         return right, [Segment(max(0.0, 1.5 * k - LEFT_LEAD * k), None), *take]
 
     def _handover(self, scene: Scene) -> tuple[list[Segment], list[Segment]]:
@@ -249,8 +249,8 @@ class Expert:
         (left_at, _), (right_at, _) = scene.sites
         if scene.closed(0):
             hold = 1.2 * k
-            left = [Segment(0.6 * k, _at(left_at, "here", CLOSED)), Segment(1.4 * k, None),
-                    Segment(1.0 * k, _at(left_at + [-0.08, 0, 0.02], "here", CLOSED)), Segment(1.0 * k, None)]
+            left = [Segment(0.6 * k, fixed_target(left_at, "here", CLOSED)), Segment(1.4 * k, None),
+                    Segment(1.0 * k, fixed_target(left_at + [-0.08, 0, 0.02], "here", CLOSED)), Segment(1.0 * k, None)]
         else:
             # The script's left gripper pushes the cube along the right grasp as it comes in and closes,
             # its targets set from where the cube is when each segment starts. From a grasp half done the
@@ -260,20 +260,20 @@ class Expert:
             base = np.array([right_at[0], right_at[1], scene.cube[2]])
             approach, shut_at = base + LEFT_APPROACH, base + LEFT_SHUT
             hold = 2.5 * k  # the left grasps for 1.5 k and shuts by 2.1 k
-            left = [Segment(1.5 * k, _at(approach, "side", OPEN)), Segment(0.6 * k, _at(shut_at, "side", CLOSED)),
+            left = [Segment(1.5 * k, fixed_target(approach, "side", OPEN)), Segment(0.6 * k, fixed_target(shut_at, "side", CLOSED)),
                     *handover_segments(k)[1][3:]]
-        right = [Segment(hold, None), Segment(0.6 * k, _at(right_at, "here", OPEN)),
-                 Segment(1.0 * k, _at(right_at + [0.10, 0, 0.05], "here", OPEN)), Segment(1.0 * k, None)]
+        right = [Segment(hold, None), Segment(0.6 * k, fixed_target(right_at, "here", OPEN)),
+                 Segment(1.0 * k, fixed_target(right_at + [0.10, 0, 0.05], "here", OPEN)), Segment(1.0 * k, None)]
         return right, left
 
     def _finish(self, scene: Scene) -> tuple[list[Segment], list[Segment]]:
         """The left gripper shuts and holds where it is; the right one opens, and backs off if it is near."""
         k = self.k
         right_at = scene.sites[1][0]
-        right = [Segment(0.6 * k, _at(right_at, "here", OPEN))]
+        right = [Segment(0.6 * k, fixed_target(right_at, "here", OPEN))]
         if scene.near(1):
-            right.append(Segment(1.0 * k, _at(right_at + [0.10, 0, 0.05], "here", OPEN)))
-        left = [Segment(0.6 * k, _at(scene.sites[0][0], "here", CLOSED))]
+            right.append(Segment(1.0 * k, fixed_target(right_at + [0.10, 0, 0.05], "here", OPEN)))
+        left = [Segment(0.6 * k, fixed_target(scene.sites[0][0], "here", CLOSED))]
         return right + [Segment(1.0 * k, None)], left + [Segment(1.0 * k, None)]
 
 
@@ -316,7 +316,7 @@ def scripted_episode(seed: int, variant: str, cut_s: float, slowdown: float = 1.
     physics = env.physics
     for step in range(min(n_steps, round(cut_s / dt))):
         episode.observe()
-        env.step(_action(timelines, commands, ik, physics.data.qpos.copy(), transfer.state(physics), step * dt))
+        env.step(timeline_action(timelines, commands, ik, physics.data.qpos.copy(), transfer.state(physics), step * dt))
     return episode
 
 
@@ -378,7 +378,7 @@ def take_over(episode: SimEpisode, max_s: float | None = None, slowdown: float =
             if plan.timelines is None:
                 outcome, reason = "cannot", plan.reason
                 break
-        actions.append(_action(plan.timelines, plan.commands, episode.ik, env.physics.data.qpos.copy(),
+        actions.append(timeline_action(plan.timelines, plan.commands, episode.ik, env.physics.data.qpos.copy(),
                                expert_state(env.physics), (i - plan_step) * dt))
         commands.append(command_vector(plan.commands))
         env.step(actions[-1])

@@ -25,7 +25,7 @@ from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
 from arm_ros.sim import script
-from arm_ros.sim.script import CLOSED, OPEN, Segment
+from arm_ros.sim.script import CLOSED, OPEN, Segment, fixed_target
 from arm_ros.sim.tasks import VARIANTS
 from arm_ros.sim.truth import FINGERS, SMOOTH_STEPS
 
@@ -85,10 +85,6 @@ def _on(obj: str, offset: tuple[float, float, float], orientation: str, grip: fl
     return target
 
 
-def _at(point, orientation: str, grip: float):
-    return lambda s: (np.asarray(point, float), orientation, grip)
-
-
 def _tip_to(gap: float, grip: float = CLOSED):
     """The right arm's command moved by the error between the peg's tip and the point `gap` in front of
     the socket's mouth along its axis (negative: inside)."""
@@ -120,7 +116,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
     k = slowdown
-    left = _pick("socket", SOCKET_GRASP, k) + [Segment(1.5 * k, _at(SOCKET_AT + SOCKET_GRASP, "pick", CLOSED))]
+    left = _pick("socket", SOCKET_GRASP, k) + [Segment(1.5 * k, fixed_target(SOCKET_AT + SOCKET_GRASP, "pick", CLOSED))]
     if variant == "miss":
         off = rng.uniform(*MISS_OFFSET)
         side = rng.uniform(-0.01, 0.01)
@@ -128,20 +124,20 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                  Segment(1.0 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", OPEN)),
                  Segment(0.6 * k, _on("peg", (off, side, PEG_GRASP[2]), "pick", CLOSED)),
                  Segment(1.0 * k, _on("peg", (off, side, 0.12), "pick", CLOSED)),
-                 Segment(1.5 * k, _at(PEG_AT, "pick", CLOSED)),
+                 Segment(1.5 * k, fixed_target(PEG_AT, "pick", CLOSED)),
                  Segment(3.0 * k, None)]
         return right, left + _hold(_duration(right) - _duration(left))
     right = _pick("peg", PEG_GRASP, k)
     if variant in ("drop", "regrasp"):
         drop_at = MEET + [rng.uniform(0.12, 0.16), rng.uniform(-0.04, 0.04), rng.uniform(-0.08, -0.04)]
-        right += [Segment(1.0 * k, _at(drop_at, "pick", CLOSED)),
-                  Segment(0.4 * k, _at(drop_at, "pick", OPEN)),
+        right += [Segment(1.0 * k, fixed_target(drop_at, "pick", CLOSED)),
+                  Segment(0.4 * k, fixed_target(drop_at, "pick", OPEN)),
                   Segment(1.5 * k, None)]
         if variant == "drop":
-            right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
+            right += [Segment(2.5 * k, fixed_target(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
             return right, left + _hold(_duration(right) - _duration(left))
         right += _pick("peg", PEG_GRASP, k, yawed=True)  # from where it landed
-    right += [Segment(1.5 * k, _at(PEG_AT, "pick", CLOSED))]
+    right += [Segment(1.5 * k, fixed_target(PEG_AT, "pick", CLOSED))]
     right += _hold(_duration(left) - _duration(right))  # until the socket is there
     if variant == "stall":  # both objects held still in the air, face to face
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from arm_ros.sim import script, transfer
-from arm_ros.sim.script import CLOSED, LEFT_GRASP, OPEN, Segment, _at
+from arm_ros.sim.script import CLOSED, LEFT_GRASP, OPEN, Segment, fixed_target
 from arm_ros.sim.tasks import LONG_VARIANTS as VARIANTS
 from arm_ros.sim.tasks import STAGES
 from arm_ros.sim.truth import dense_progress, smooth_contacts
@@ -86,11 +86,11 @@ def _put_down(place: tuple[float, float], k: float) -> list[Segment]:
     grasp reaches there (the cube 8 cm above the table: lower, the forearm would meet the table), open,
     back up and away."""
     grip = np.array([place[0], place[1], CUBE_REST_Z]) + LEFT_GRASP
-    return [Segment(1.5 * k, _at(grip + [0, 0, 0.14], "side", CLOSED)),
-            Segment(1.0 * k, _at(grip + [0, 0, 0.14], "flat", CLOSED)),
-            Segment(1.2 * k, _at(grip + [0, 0, SET_DOWN_HEIGHT], "flat", CLOSED)),
-            Segment(0.6 * k, _at(grip + [0, 0, SET_DOWN_HEIGHT], "flat", OPEN)),
-            Segment(1.2 * k, _at(grip + [-0.12, 0, 0.16], "flat", OPEN))]
+    return [Segment(1.5 * k, fixed_target(grip + [0, 0, 0.14], "side", CLOSED)),
+            Segment(1.0 * k, fixed_target(grip + [0, 0, 0.14], "flat", CLOSED)),
+            Segment(1.2 * k, fixed_target(grip + [0, 0, SET_DOWN_HEIGHT], "flat", CLOSED)),
+            Segment(0.6 * k, fixed_target(grip + [0, 0, SET_DOWN_HEIGHT], "flat", OPEN)),
+            Segment(1.2 * k, fixed_target(grip + [-0.12, 0, 0.16], "flat", OPEN))]
 
 
 def _hold(duration: float) -> list[Segment]:

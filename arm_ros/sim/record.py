@@ -70,7 +70,7 @@ def _make_env(rig: str = "default", task: str = "transfer"):
     return env, DT
 
 
-def _write_joints(writer, preset, env, qpos: np.ndarray, t_ns: int) -> None:
+def write_joints(writer, preset, env, qpos: np.ndarray, t_ns: int) -> None:
     """Both follower arms' JointState (6 joints, gripper, two finger joints) at t_ns."""
     from arm_ros.io.writer import joint_state_msg
     from arm_ros.sim.ik import ARM_QPOS
@@ -82,7 +82,7 @@ def _write_joints(writer, preset, env, qpos: np.ndarray, t_ns: int) -> None:
         writer.write(src.topic, t_ns, joint_state_msg(t_ns, JOINT_NAMES, [*obs_qpos[a], *fingers]))
 
 
-def _write_frames(writer, preset, physics, spec: EpisodeSpec, t_ns: int) -> None:
+def write_frames(writer, preset, physics, spec: EpisodeSpec, t_ns: int) -> None:
     """One frame of each camera, rendered now, as JPEG CompressedImage or rgb8 Image."""
     from arm_ros.io.writer import compressed_msg, image_msg
     from arm_ros.sim.scene import CAMERAS
@@ -96,7 +96,7 @@ def _write_frames(writer, preset, physics, spec: EpisodeSpec, t_ns: int) -> None
             writer.write(base, t_ns, image_msg(t_ns, rgb, "rgb8"))
 
 
-def _action(timelines: dict, commands: dict, ik, qpos: np.ndarray, state: dict, t: float) -> np.ndarray:
+def timeline_action(timelines: dict, commands: dict, ik, qpos: np.ndarray, state: dict, t: float) -> np.ndarray:
     """The joint-space action at time t: each arm's timeline target through the IK (updates `commands`)."""
     from arm_ros.sim.ik import ARM_QPOS
 
@@ -147,7 +147,7 @@ def command_vector(commands: dict) -> np.ndarray:
                            for pos, rot, g in (commands[0], commands[1])])
 
 
-def _write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str, list],
+def write_policy_data(path: Path, spec: EpisodeSpec, dt: float, rows: dict[str, list],
                        progress: np.ndarray) -> None:
     """`<episode>.policy.npz`, one row per control step (the joint stream's stamps, START_NS + step * dt):
     `qpos` (14, gym-aloha's observation), `ee` (18, both grip sites' pose_vector), `cube` (7, position
@@ -231,7 +231,7 @@ def simulate(spec: EpisodeSpec, on_step: Callable | None = None) -> Simulated:
             on_step(step, START_NS + round(step * dt * NS), env, qpos)
         if step == n_steps:
             break
-        rows["action"].append(_action(timelines, commands, ik, qpos, state, step * dt))
+        rows["action"].append(timeline_action(timelines, commands, ik, qpos, state, step * dt))
         rows["command"].append(command_vector(commands))
         env.step(rows["action"][-1])
     arrays = {k: np.array(v) for k, v in truth.items()}
@@ -253,15 +253,15 @@ def record_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict:
     custom = {"task": get_task(spec.task).instruction}
     with BagWriter(out_dir / spec.name, "mcap", custom_data=custom) as writer:
         def write(step: int, t_ns: int, env, qpos: np.ndarray) -> None:
-            _write_joints(writer, preset, env, qpos, t_ns)
+            write_joints(writer, preset, env, qpos, t_ns)
             if step * DT >= next_frame[0] - 1e-9:
                 next_frame[0] += 1 / spec.camera_hz
-                _write_frames(writer, preset, env.physics, spec, t_ns)
+                write_frames(writer, preset, env.physics, spec, t_ns)
 
         sim = simulate(spec, write)
     summary = _summary(spec, sim)
     if spec.policy_data:
-        _write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, sim.dt, sim.rows, sim.progress)
+        write_policy_data(out_dir / f"{spec.name}.policy.npz", spec, sim.dt, sim.rows, sim.progress)
     with atomic_path(out_dir / f"{spec.name}.truth.json") as tmp:
         tmp.write_text(json.dumps(summary))
     return summary

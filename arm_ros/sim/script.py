@@ -105,7 +105,9 @@ def _cube(offset: tuple[float, float, float], orientation: str, grip: float):
     return lambda s: (s["cube"] + Rotation.from_euler("z", s["cube_yaw"]).apply(offset), orientation, grip)
 
 
-def _at(point: np.ndarray, orientation: str, grip: float):
+def fixed_target(point, orientation: str, grip: float):
+    """A segment's target that ignores the scene: `point` with `orientation` and gripper `grip`."""
+    point = np.asarray(point, float)
     return lambda s: (point, orientation, grip)
 
 
@@ -126,22 +128,22 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
                   Segment(1.0 * k, _cube((off, side, 0.0), "pick_aligned", OPEN)),
                   Segment(0.6 * k, _cube((off, side, 0.0), "pick_aligned", CLOSED)),
                   Segment(1.0 * k, _cube((off, side, 0.12), "pick_aligned", CLOSED)),
-                  Segment(1.5 * k, _at(MEET + [0.0, 0, 0], "pick", CLOSED)),
+                  Segment(1.5 * k, fixed_target(MEET + [0.0, 0, 0], "pick", CLOSED)),
                   Segment(3.0 * k, None)]
         return missed, [Segment(sum(s.duration for s in missed), None)]
     right += pick
     if variant in ("drop", "regrasp"):
         drop_at = MEET + [rng.uniform(0.08, 0.12), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.0)]
-        right += [Segment(1.0 * k, _at(drop_at, "pick", CLOSED)),
-                  Segment(0.4 * k, _at(drop_at, "pick", OPEN)),
+        right += [Segment(1.0 * k, fixed_target(drop_at, "pick", CLOSED)),
+                  Segment(0.4 * k, fixed_target(drop_at, "pick", OPEN)),
                   Segment(1.5 * k, None)]
         if variant == "drop":
-            right += [Segment(2.5 * k, _at(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
+            right += [Segment(2.5 * k, fixed_target(drop_at + [0.05, 0, 0.05], "pick", OPEN)), Segment(1.0 * k, None)]
             return right, [Segment(sum(s.duration for s in right), None)]
         right += pick  # regrasp from where the cube landed
     if variant == "stall":
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
-    right += [Segment(1.5 * k, _at(MEET, "pick", CLOSED))]
+    right += [Segment(1.5 * k, fixed_target(MEET, "pick", CLOSED))]
     t_meet = sum(s.duration for s in right)
     right_release, left_take = handover_segments(k)
     return right + right_release, [Segment(max(0.0, t_meet - LEFT_LEAD * k), None), *left_take]
@@ -165,13 +167,13 @@ def handover_segments(k: float) -> tuple[list[Segment], list[Segment]]:
     back off) and the left arm's (to the side of the cube, grasp, take it away). The left arm's segments
     start LEFT_LEAD * k before the right arm arrives, the right arm's when it has."""
     right = [Segment(3.0 * k, None),
-             Segment(0.6 * k, _at(MEET, "pick", OPEN)),
-             Segment(1.0 * k, _at(MEET + [0.10, 0, 0.05], "pick", OPEN)),
+             Segment(0.6 * k, fixed_target(MEET, "pick", OPEN)),
+             Segment(1.0 * k, fixed_target(MEET + [0.10, 0, 0.05], "pick", OPEN)),
              Segment(1.0 * k, None)]
-    left = [Segment(2.0 * k, _at(MEET + [-0.12, 0, 0], "side", OPEN)),
+    left = [Segment(2.0 * k, fixed_target(MEET + [-0.12, 0, 0], "side", OPEN)),
             Segment(1.5 * k, _cube(LEFT_GRASP, "side", OPEN)),
             Segment(0.6 * k, _cube(LEFT_GRASP, "side", CLOSED)),
             Segment(0.9 * k, None),
-            Segment(1.0 * k, _at(MEET + [-0.10, 0, 0.02], "side", CLOSED)),
+            Segment(1.0 * k, fixed_target(MEET + [-0.10, 0, 0.02], "side", CLOSED)),
             Segment(1.0 * k, None)]
     return right, left

@@ -58,7 +58,7 @@ def rollout(tmp_path_factory):
     try:
         args = [sys.executable, "-m", "arm_ros.nodes.sim_rollout", "--ros-args"]
         for p in ("policy:=scripted:drop", "seed:=3", "max_s:=40.0", "camera_hz:=2.0", "width:=160", "height:=120",
-                  f"reaction_s:={REACTION_S}", f"out_dir:={tmp}", f"episode:={EPISODE}"):
+                  f"reaction_s:={REACTION_S}", f"out_dir:={tmp}", f"episode:={EPISODE}", "policy_data:=true"):
             args += ["-p", p]
         done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     finally:
@@ -85,6 +85,10 @@ def test_the_monitor_asks_after_the_drop_and_the_expert_finishes(rollout):
     start = summary["monitor_events"][1]
     assert start["reason"] == "leader_motion" and takeover["start_s"] < start["t_s"] <= takeover["start_s"] + 1
     assert len(summary["ticks"]) >= summary["steps"] * DT - 1, "every tick in lockstep"
+    with np.load(rollout[0] / f"{EPISODE}.policy.npz") as d:
+        expert = d["expert"]
+    (driven,) = np.flatnonzero(np.diff(np.r_[0, expert > 0, 0])).reshape(-1, 2)
+    assert len(expert) == summary["steps"] and tuple(driven * DT) == pytest.approx((takeover["start_s"], takeover["end_s"]))
 
 
 def test_the_takeover_is_logged_cut_and_annotated(rollout):
@@ -112,6 +116,7 @@ def test_the_takeover_is_logged_cut_and_annotated(rollout):
 
 @pytest.mark.parametrize("param, starts, names", [
     ("policy:=scripted:fly", "sim_rollout: policy scripted:fly: the transfer task's variants are success, drop", ""),
+    ("trigger:=sometimes", "sim_rollout: trigger 'sometimes': give monitor, truth, none or at:T1,T2", ""),
     ("wait_s:=1.0", "sim_rollout: after 1 s nobody on ", "/reward_node/reward")])
 def test_a_bad_policy_or_no_nodes_is_one_line(tmp_path, param, starts, names):
     """Nothing to drive with, or nobody listening (no reward_node or monitor started): one line, exit 1,

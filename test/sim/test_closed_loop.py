@@ -69,3 +69,33 @@ def test_a_checkpoint_policy_drives_before_and_after_the_expert(tmp_path):
 def test_a_policy_that_is_not_one_is_refused_in_one_line(policy, says):
     with pytest.raises(ArmError, match=says):
         start(policy, 0)
+
+
+def test_moments_fixed_in_advance_spend_at_most_the_budget_and_the_rows_are_a_demo(tmp_path):
+    from arm_ros.sim.closed_loop import AtTimes
+    from arm_ros.sim.policy import load_demos
+
+    episode, policy = start("scripted:drop", 3)
+    result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=10.0, takeover_s=2.0, trigger=AtTimes([2.0, 5.0, 8.0]),
+                        budget_s=3.0).run()
+    assert [(t.start_s, t.end_s) for t in result.takeovers] == [(2.0, 4.0), (5.0, 6.0)], "the budget ends the second"
+    assert result.expert_s == pytest.approx(3.0)
+    (demo,) = load_demos(result.write_policy_data(tmp_path / "rollout.policy.npz", 3, episode.dt).parent)
+    assert len(demo) == result.steps and demo.progress[-1] == pytest.approx(result.progress[-1], abs=1e-4)
+    with np.load(tmp_path / "rollout.policy.npz") as d:
+        expert = d["expert"]
+    assert runs(list(expert > 0)) == [(100, 200), (250, 300)] and np.isfinite(demo.action).all()
+    assert demo.obs[150, -1] == pytest.approx(150 * episode.dt), "the clock is the policy's last input"
+
+
+def test_the_truth_trigger_answers_half_a_second_after_the_second_that_fell():
+    from arm_ros.core.labels import labels_from_progress
+    from arm_ros.sim.closed_loop import AtTimes, TruthFalls
+
+    episode, policy = start("scripted:drop", 3)
+    alone = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=12.0, trigger=AtTimes([])).run()
+    fell = int(np.flatnonzero(labels_from_progress(np.array(alone.progress)) == -1)[0])  # the second [fell, fell + 1]
+    episode, policy = start("scripted:drop", 3)
+    result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=12.0, takeover_s=1.0,
+                        trigger=TruthFalls(reaction_s=0.5)).run()
+    assert result.takeovers[0].start_s == pytest.approx(fell + 1.5), (fell, result.takeovers)

@@ -116,7 +116,7 @@ def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """One episode's physics without renders or a bag, as `record_episode` steps it: the dense
     progress, the contact flags (left, right, table) and the cube's position per control step."""
     from arm_ros.sim import script
-    from arm_ros.sim.record import _action, start_episode
+    from arm_ros.sim.record import timeline_action, start_episode
     from arm_ros.sim.truth import contact_flags, dense_progress
 
     env, dt, ik, timelines, commands, n_steps = start_episode(spec)
@@ -131,7 +131,7 @@ def simulate_truth(spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarra
         grip.append(ik.site_pose(qpos, 1)[0])
         if step == n_steps:
             break
-        env.step(_action(timelines, commands, ik, qpos, state, step * dt))
+        env.step(timeline_action(timelines, commands, ik, qpos, state, step * dt))
     flags, cube = np.array(flags), np.array(cube)
     return dense_progress(flags, cube, np.array(grip)), flags, cube
 
