@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -47,13 +48,15 @@ LABELS = {"arm": "ARM's monitor", "random": "random moments", "truth": "truth (o
 VARIANTS = "success,drop,success,regrasp,success,stall,success,miss"  # the AW-BC experiment's demos
 ROLLOUT_SEED0, CLEAN_SEED0 = 500, 800  # DAgger rollouts and the extra clean demos (the demos use 0..)
 STALL_S = 3  # this many stagnant seconds before completion make a rollout "stalled", not clean
-SMALL = dict(episodes=2, variants="success,drop", rounds=1, rollouts=1, eval_seeds=2, steps=10, max_s=4.0,
-             budget_s=2.0, takeover_s=1.5, size=48, camera_hz=2.0, hidden=32, random_takeovers=1)
+PREEMPT_S = 3  # a fall another trigger's takeover followed within this long is not counted as missed
+SMALL = dict(episodes=2, variants="success,drop", rounds=1, rollouts=1, eval_seeds=2, steps=10, max_s=4.0, live_max_s=4.0,
+             budget_s=2.0, takeover_s=1.5, width=64, height=48, camera_hz=2.0, hidden=32, random_takeovers=1)
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, required=True, help="work folder (created)")
+    p.add_argument("--out", type=Path, required=True, help="work folder (created; its demos and round-0 policy "
+                   "are reused when there, everything after is redone)")
     p.add_argument("--episodes", type=int, default=24, help="demos for round 0 (default: 24)")
     p.add_argument("--variants", default=VARIANTS, help=f"the demos' variants, cycled (default: {VARIANTS})")
     p.add_argument("--rounds", type=int, default=2, help="DAgger rounds (default: 2)")
@@ -62,12 +65,21 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--takeover-s", type=float, default=4.0, help="s the expert drives per takeover (default: 4)")
     p.add_argument("--random-takeovers", type=int, default=None, metavar="N",
                    help="the random trigger's takeovers per round (default: as many as ARM's in that round)")
-    p.add_argument("--max-s", type=float, default=20.0, help="rollout time limit, live and held out (default: 20)")
+    p.add_argument("--max-s", type=float, default=20.0, help="held-out rollouts' time limit (default: 20, as the "
+                   "AW-BC experiment's)")
+    p.add_argument("--live-max-s", type=float, default=30.0, help="live rollouts' time limit (default: 30: a request "
+                   "on a stall comes after the monitor's stagnant_s, 10 s, and the expert needs time to finish)")
     p.add_argument("--eval-seeds", type=int, default=30, help="held-out initial states, seeds 1000.. (default: 30)")
     p.add_argument("--steps", type=int, default=3000, help="policy optimizer steps (default: 3000)")
+    p.add_argument("--train-seeds", type=int, default=1, help="policy training seeds per round and trigger, all "
+                   "evaluated; seed 0's policy is the one rolled out live (default: 1)")
+    p.add_argument("--reuse-live", action="store_true", help="reuse the live rollouts, fragments and clean demos "
+                   "already in --out (a run with the same flags): only retrain and evaluate")
     p.add_argument("--hidden", type=int, default=256, help="policy MLP width (default: 256)")
     p.add_argument("--horizon", type=int, default=25, help="chunk length = AW-BC gain horizon, 50 Hz steps (default: 25)")
-    p.add_argument("--size", type=int, default=96, help="camera width and height, demos and rollouts (default: 96)")
+    p.add_argument("--width", type=int, default=128, help="camera width, demos and rollouts (default: 128)")
+    p.add_argument("--height", type=int, default=96, help="camera height (default: 96; 4:3 as the bundled "
+                   "model's frames, which it sees at 96x72)")
     p.add_argument("--camera-hz", type=float, default=2.0, help="camera rate, demos and rollouts (default: 2)")
     p.add_argument("--model", default=None, help="ARM checkpoint for reward_node and the annotation (default: bundled)")
     p.add_argument("--workers", type=int, default=2, help="processes for recording, training, held-out rollouts")
@@ -85,7 +97,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
 # -- data ---------------------------------------------------------------------------------------
 def record(out: Path, episodes: int, variants: str, seed_start: int, args: argparse.Namespace) -> None:
     arm("sim", "record", "--out", str(out), "--episodes", str(episodes), "--variants", variants, "--seed-start",
-        str(seed_start), "--width", str(args.size), "--height", str(args.size), "--camera-hz", str(args.camera_hz),
+        str(seed_start), "--width", str(args.width), "--height", str(args.height), "--camera-hz", str(args.camera_hz),
         "--workers", str(args.workers), "--policy-data")
 
 
@@ -122,7 +134,7 @@ def fragment_demos(rollout_dir: Path, episode: str, annotation: Path | None, out
     return paths
 
 
-def train_one(out: str, trigger: str, round_: int, args: dict) -> str:
+def train_one(out: str, trigger: str, round_: int, args: dict, seed: int = 0) -> str:
     """Train and save one round's policy of a trigger (in a worker process): the demos (weight 1), the
     trigger's fragments of every round so far (ARM's AW-BC weights) or, for `none`, its extra clean demos."""
     import torch
@@ -142,8 +154,8 @@ def train_one(out: str, trigger: str, round_: int, args: dict) -> str:
         for d in extra:
             with np.load(folder / f"{d.name}.policy.npz") as f:
                 weights.append(f["weight"].astype(np.float32) if "weight" in f.files else np.ones(len(d), np.float32))
-    config = PolicyConfig(horizon=args["horizon"], steps=args["steps"], hidden=args["hidden"], seed=0)
-    path = base / "policies" / f"{trigger}_round{round_}.pt"
+    config = PolicyConfig(horizon=args["horizon"], steps=args["steps"], hidden=args["hidden"], seed=seed)
+    path = base / "policies" / f"{trigger}_round{round_}_seed{seed}.pt"
     save_policy(train_policy(chunk_dataset(demos, weights, args["horizon"]), config), path)
     return str(path)
 
@@ -187,14 +199,14 @@ def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: st
     """One rollout over DDS with fresh nodes; its summary (sim_rollout's rollout.json)."""
     nodes = Nodes(folder, episode, args.model)
     try:
-        params = [f"policy:={policy}", f"seed:={seed}", f"max_s:={args.max_s}", f"takeover_s:={args.takeover_s}",
+        params = [f"policy:={policy}", f"seed:={seed}", f"max_s:={args.live_max_s}", f"takeover_s:={args.takeover_s}",
                   f"trigger:={trigger}", f"budget_s:={max(budget_s, 0.0)}", "policy_data:=true", "ensemble:=true",
-                  f"camera_hz:={args.camera_hz}", f"width:={args.size}", f"height:={args.size}",
+                  f"camera_hz:={args.camera_hz}", f"width:={args.width}", f"height:={args.height}",
                   f"out_dir:={folder}", f"episode:={episode}"]
         cmd = [sys.executable, "-m", "arm_ros.nodes.sim_rollout", "--ros-args"]
         for p in params:
             cmd += ["-p", p]
-        done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=args.max_s * 20 + 300)
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=args.live_max_s * 20 + 300)
     finally:
         nodes.stop()
     if done.returncode != 0:
@@ -212,7 +224,8 @@ def random_moments(rng: np.random.Generator, k: int, rollouts: int, max_s: float
 
 def run_round(args: argparse.Namespace, trigger: str, round_: int, policy: str, moments: list[list[float]] | None
               ) -> list[dict]:
-    """A trigger's live rollouts of one round, then their fragments cut, annotated and turned into demos."""
+    """A trigger's live rollouts of one round, then their fragments cut, annotated and turned into demos
+    (with --reuse-live, those already there are read back instead)."""
     folder = args.out / trigger / f"round{round_}"
     fragments = folder / "fragments"
     fragments.mkdir(parents=True, exist_ok=True)
@@ -223,6 +236,12 @@ def run_round(args: argparse.Namespace, trigger: str, round_: int, policy: str, 
             "at:" + ",".join(f"{t:g}" for t in moments[i]) if moments[i] else "none")
         episode = f"rollout_{seed:04d}"
         t0 = time.perf_counter()
+        done = folder / f"{episode}.rollout.json"
+        if args.reuse_live and done.exists():
+            s = json.loads(done.read_text())
+            used += s["expert_s"]
+            summaries.append(s)
+            continue
         s = live_rollout(folder, episode, policy, seed, when, args.budget_s - used, args)
         used += s["expert_s"]
         summaries.append(s)
@@ -257,7 +276,8 @@ def clean_demos(args: argparse.Namespace, round_: int, seconds: float) -> float:
     folder = args.out / "none" / f"round{round_}" / "clean"
     total, seed = 0.0, CLEAN_SEED0 + 50 * (round_ - 1)
     while total < seconds - 1e-9:
-        record(folder, 1, "success", seed, args)
+        if not (folder / f"episode_{seed:04d}_success.policy.npz").exists():
+            record(folder, 1, "success", seed, args)
         with np.load(folder / f"episode_{seed:04d}_success.policy.npz") as d:
             total += float(d["t_s"][-1])
         seed += 1
@@ -290,22 +310,26 @@ def trigger_moments(summary: dict, trigger: str) -> list[float]:
 
 def request_figures(summaries: list[dict], moments) -> dict:
     """Latency after the first truly regressive second (the policy's part, before the first takeover),
-    recall of regressive rollouts, false requests on clean ones, and the share of requests that came
+    recall of regressive rollouts (one whose fall another trigger's takeover followed within PREEMPT_S
+    is `preempted`, not missed), false requests on clean ones, and the share of requests that came
     where the truth regressed or stalled (a -1 in the 3 s before, or 3 stagnant seconds)."""
     from arm_ros.core.labels import labels_from_progress
 
-    latencies, regressive, caught, clean, false, hits, asked = [], 0, 0, 0, 0, 0, 0
+    latencies, regressive, caught, preempted, clean, false, hits, asked = [], 0, 0, 0, 0, 0, 0, 0
     for s in summaries:
         labels, when = prefix_labels(s), moments(s)
         prefix_end = s["takeovers"][0]["start_s"] if s["takeovers"] else float("inf")
         early = [t for t in when if t <= prefix_end + 1e-6]
         falls = np.flatnonzero(labels == -1)
         if len(falls):
-            regressive += 1
             after = [t - (falls[0] + 1) for t in early if t >= falls[0]]
             if after:
-                caught += 1
+                regressive, caught = regressive + 1, caught + 1
                 latencies.append(min(after))
+            elif prefix_end < falls[0] + 1 + PREEMPT_S:
+                preempted += 1  # another trigger took over before these moments could have come
+            else:
+                regressive += 1
         elif not stalled(labels[: next((i for i, p in enumerate(s["progress"]) if p >= 1.0), len(labels))]):
             clean += 1
             false += bool(early)
@@ -315,20 +339,24 @@ def request_figures(summaries: list[dict], moments) -> dict:
             window = full[max(0, k - 3): k]
             asked += 1
             hits += bool(len(window) and ((window == -1).any() or (window == 0).all()))
-    return {"regressive": regressive, "caught": caught, "recall": caught / regressive if regressive else None,
+    return {"regressive": regressive, "caught": caught, "preempted": preempted,
+            "recall": caught / regressive if regressive else None,
             "median_latency_s": float(np.median(latencies)) if latencies else None, "clean": clean,
             "false_on_clean": false, "false_rate": false / clean if clean else None,
             "requests": asked, "where_truth_failed": hits / asked if asked else None}
 
 
 def summarise(results: dict, live: dict, seconds: dict) -> dict:
-    """Per round and trigger: success (Wilson CI), expert seconds (this round, so far), takeovers, requests."""
+    """Per round and trigger, pooled over training seeds: success (Wilson CI, and per seed), expert seconds
+    (this round, so far), takeovers, requests."""
     rows = {}
-    for (trigger, r), path in results["policies"].items():
-        rs = results["eval"][path]
+    for (trigger, r), paths in results["policies"].items():
+        rs = [x for p in paths for x in results["eval"][p]]
         k, n = sum(x.success for x in rs), len(rs)
         row = {"round": r, "trigger": trigger, "successes": k, "rollouts": n, "success": k / n if n else 0.0,
-               "ci95": wilson(k, n), "expert_s": seconds.get((trigger, r), 0.0),
+               "ci95": wilson(k, n), "per_seed_success": [float(np.mean([x.success for x in results["eval"][p]]))
+                                                         for p in paths],
+               "expert_s": seconds.get((trigger, r), 0.0),
                "expert_s_total": sum(v for (t, q), v in seconds.items() if t == trigger and q <= r)}
         if (trigger, r) in live:
             sums = live[(trigger, r)]
@@ -343,12 +371,13 @@ def fmt(v, spec: str = ".2f") -> str:
 
 
 def table(rows: dict) -> str:
-    lines = ["| round | trigger | success % (95 % CI) | expert s (total) | takeovers | latency s | "
-             "asked where truth failed |", "| ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| round | trigger | success % (95 % CI) | per training seed | expert s (total) | takeovers | "
+             "latency s | asked where truth failed |", "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for row in rows.values():
         lo, hi = row["ci95"]
         lines.append(f"| {row['round']} | {LABELS[row['trigger']] if row['round'] else 'plain BC (start)'} | "
-                     f"{100 * row['success']:.1f} ({100 * lo:.1f}-{100 * hi:.1f}) | {row['expert_s']:.1f} "
+                     f"{100 * row['success']:.1f} ({100 * lo:.1f}-{100 * hi:.1f}) | "
+                     f"{' / '.join(f'{100 * v:.0f}' for v in row['per_seed_success'])} | {row['expert_s']:.1f} "
                      f"({row['expert_s_total']:.1f}) | {row.get('takeovers', '-')} | "
                      f"{fmt(row.get('median_latency_s'), '.1f')} | {fmt(row.get('where_truth_failed'))} |")
     return "\n".join(lines)
@@ -384,17 +413,30 @@ def figure(rows: dict, path: Path, subtitle: str) -> None:
 
 # -- the run ---------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
+    from arm_ros.core.atomic import write_json
     from arm_ros.sim.rollout import evaluate, map_processes
 
     args = parse(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     print(machine(), flush=True)
     t_start, timings = time.perf_counter(), {}
-    record(args.out / "demos", args.episodes, args.variants, 0, args)
-    timings["record"] = time.perf_counter() - t_start
     train_args = {"horizon": args.horizon, "steps": args.steps, "hidden": args.hidden}
-    policies = {("bc", 0): train_one(str(args.out), "bc", 0, train_args)}
-    current = {t: policies[("bc", 0)] for t in TRIGGERS}
+    made = {"episodes": args.episodes, "variants": args.variants, "width": args.width, "height": args.height,
+            "camera_hz": args.camera_hz, **train_args}  # what the demos and round 0 were made with
+    stamp = args.out / "round0.json"
+    if not stamp.exists() or json.loads(stamp.read_text()) != made:
+        shutil.rmtree(args.out / "demos", ignore_errors=True)
+        record(args.out / "demos", args.episodes, args.variants, 0, args)
+        train_one(str(args.out), "bc", 0, train_args)
+        write_json(stamp, made)
+    timings["record and round 0"] = time.perf_counter() - t_start
+    start = [str(args.out / "policies" / "bc_round0_seed0.pt")]
+    jobs = [(str(args.out), "bc", 0, train_args, s) for s in range(1, args.train_seeds)]
+    policies = {("bc", 0): start + (list(map_processes(train_one, *zip(*jobs), workers=args.workers)) if jobs else [])}
+    if not args.reuse_live:
+        for trigger in TRIGGERS:  # what a run before left of the rounds
+            shutil.rmtree(args.out / trigger, ignore_errors=True)
+    current = {t: policies[("bc", 0)][0] for t in TRIGGERS}
     print(f"[round 0] {len(os.listdir(args.out / 'demos'))} demo files, plain BC trained", flush=True)
     live: dict[tuple[str, int], list[dict]] = {}
     seconds: dict[tuple[str, int], float] = {}
@@ -404,34 +446,36 @@ def main(argv: list[str] | None = None) -> int:
         live[("arm", r)] = run_round(args, "arm", r, current["arm"], None)
         used = [sum(len(s["takeovers"]) for s in live[("arm", r)]), sum(s["expert_s"] for s in live[("arm", r)])]
         k = used[0] if args.random_takeovers is None else args.random_takeovers
-        moments = random_moments(np.random.default_rng(r), k, args.rollouts, args.max_s)
+        moments = random_moments(np.random.default_rng(r), k, args.rollouts, args.live_max_s)
         live[("random", r)] = run_round(args, "random", r, current["random"], moments)
         live[("truth", r)] = run_round(args, "truth", r, current["truth"], None)
         timings["live"] += time.perf_counter() - t0
         for t in LIVE:
             seconds[(t, r)] = sum(s["expert_s"] for s in live[(t, r)])
         seconds[("none", r)] = clean_demos(args, r, used[1])
-        jobs = [(str(args.out), t, r, train_args) for t in TRIGGERS]
-        for (_, t, _, _), path in zip(jobs, map_processes(train_one, *zip(*jobs), workers=args.workers)):
-            current[t] = policies[(t, r)] = path
+        jobs = [(str(args.out), t, r, train_args, s) for t in TRIGGERS for s in range(args.train_seeds)]
+        for (_, t, _, _, s), path in zip(jobs, map_processes(train_one, *zip(*jobs), workers=args.workers)):
+            policies.setdefault((t, r), []).append(path)
+        current = {t: policies[(t, r)][0] for t in TRIGGERS}
         print(f"[round {r}] expert s: " + ", ".join(f"{t} {seconds[(t, r)]:.1f}" for t in TRIGGERS), flush=True)
     t0 = time.perf_counter()
     seeds = list(range(1000, 1000 + args.eval_seeds))
-    evaluated = evaluate(sorted(set(policies.values())), seeds, workers=args.workers, max_s=args.max_s, ensemble=True)
+    evaluated = evaluate(sorted({p for paths in policies.values() for p in paths}), seeds, workers=args.workers,
+                         max_s=args.max_s, ensemble=True)
     timings["held-out rollouts"] = time.perf_counter() - t0
     rows = summarise({"policies": policies, "eval": evaluated}, live, seconds)
     arm_live = request_figures([s for (t, _), sums in live.items() for s in sums],
                                lambda s: [q["t_s"] for q in s["requests"]])
     timings["total"] = time.perf_counter() - t_start
-    with open(args.out / "results.json", "w") as f:
-        json.dump({"args": {k: str(v) for k, v in vars(args).items()}, "timings_s": timings, "rows": rows,
-                   "arm_requests_all_live": arm_live,
-                   "live": {f"{t}_round{r}": sums for (t, r), sums in live.items()}}, f, indent=1)
+    write_json(args.out / "results.json", {"args": {k: str(v) for k, v in vars(args).items()}, "timings_s": timings,
+                                           "rows": rows, "arm_requests_all_live": arm_live,
+                                           "live": {f"{t}_round{r}": sums for (t, r), sums in live.items()}})
     figure(rows, args.figure, f"{args.episodes} demos, {args.rounds} rounds x {args.rollouts} live rollouts per "
            f"trigger, budget {args.budget_s:g} expert s per round, {args.eval_seeds} held-out seeds, 95 % Wilson CI")
     print("\n" + table(rows))
     print(f"\nARM's requests over all {sum(len(v) for v in live.values())} live rollouts (before the first takeover): "
-          f"recall {fmt(arm_live['recall'])} of {arm_live['regressive']} regressive, median latency "
+          f"recall {fmt(arm_live['recall'])} of {arm_live['regressive']} regressive ({arm_live['preempted']} more preempted "
+          f"by another trigger's takeover), median latency "
           f"{fmt(arm_live['median_latency_s'], '.1f')} s, false requests on {fmt(arm_live['false_rate'])} of "
           f"{arm_live['clean']} clean")
     print(f"\ntotal {timings['total'] / 60:.1f} min (live {timings['live'] / 60:.1f}); figure {args.figure}; "

@@ -76,8 +76,8 @@ class ScriptedPolicy:
     def act(self, episode: SimEpisode, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(command, joint action) at control step `step`."""
         physics = episode.env.physics
-        action = timeline_action(self.timelines, self.commands, episode.ik, physics.data.qpos.copy(), transfer.state(physics),
-                         step * episode.dt)
+        action = timeline_action(self.timelines, self.commands, episode.ik, physics.data.qpos.copy(),
+                                 transfer.state(physics), step * episode.dt)
         return command_vector(self.commands), action
 
 
@@ -132,10 +132,14 @@ class AtTimes:
 
     times: list[float]
 
+    def __post_init__(self) -> None:
+        self.times = sorted(self.times)
+
     def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
-        due = [t for t in self.times if t <= t_s + 1e-9]
-        self.times = [t for t in self.times if t > t_s + 1e-9]
-        return bool(due)
+        if self.times and self.times[0] <= t_s + 1e-9:
+            self.times.pop(0)
+            return True
+        return False
 
 
 @dataclass
@@ -144,13 +148,13 @@ class TruthFalls:
     the second before it (the labelling rule's -1: it dropped by more than the label threshold)."""
 
     reaction_s: float = 0.5
-    next_tick: int = 1
+    next_tick: int = 1  # the first tick not yet read
 
     def wants(self, loop: "ClosedLoop", t_s: float) -> bool:
-        if t_s < self.next_tick + self.reaction_s - 1e-9:
+        tick = int(np.floor(t_s - self.reaction_s + 1e-9))  # the latest tick whose reaction point has come
+        if tick < self.next_tick:
             return False
-        tick = self.next_tick
-        self.next_tick = int(np.floor(t_s - self.reaction_s + 1e-9)) + 1
+        self.next_tick = tick + 1
         per_s = round(1 / loop.episode.dt)
         progress = loop.episode.progress()
         if len(progress) <= tick * per_s:

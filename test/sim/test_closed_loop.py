@@ -76,15 +76,16 @@ def test_moments_fixed_in_advance_spend_at_most_the_budget_and_the_rows_are_a_de
     from arm_ros.sim.policy import load_demos
 
     episode, policy = start("scripted:drop", 3)
-    result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=10.0, takeover_s=2.0, trigger=AtTimes([2.0, 5.0, 8.0]),
+    result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=10.0, takeover_s=2.0, trigger=AtTimes([5.0, 2.0, 3.0]),
                         budget_s=3.0).run()
-    assert [(t.start_s, t.end_s) for t in result.takeovers] == [(2.0, 4.0), (5.0, 6.0)], "the budget ends the second"
+    assert [(t.start_s, t.end_s) for t in result.takeovers] == [(2.0, 4.0), (4.0, 5.0)], \
+        "3 s, inside the first, starts the second as it ends; the budget cuts that one short, and 5 s never comes"
     assert result.expert_s == pytest.approx(3.0)
     (demo,) = load_demos(result.write_policy_data(tmp_path / "rollout.policy.npz", 3, episode.dt).parent)
     assert len(demo) == result.steps and demo.progress[-1] == pytest.approx(result.progress[-1], abs=1e-4)
     with np.load(tmp_path / "rollout.policy.npz") as d:
         expert = d["expert"]
-    assert runs(list(expert > 0)) == [(100, 200), (250, 300)] and np.isfinite(demo.action).all()
+    assert runs(list(expert > 0)) == [(100, 250)] and np.isfinite(demo.action).all()
     assert demo.obs[150, -1] == pytest.approx(150 * episode.dt), "the clock is the policy's last input"
 
 

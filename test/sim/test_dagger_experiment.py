@@ -49,7 +49,7 @@ def test_the_random_takeover_is_cut_weighed_and_trained_on(small_run):
     assert len(demo) == round((takeover["end_s"] - takeover["start_s"]) / 0.02) == len(weight) and expert.all()
     assert demo.obs[0, -1] == pytest.approx(takeover["start_s"], abs=0.021), "the clock runs on from the rollout's"
     assert weight[-1] > 0 and weight[0] == 0, "ARM's weights from the fragment, 0 before the monitor saw the leader move"
-    bc, after = (load_policy(out / "policies" / f"{n}.pt") for n in ("bc_round0", "random_round1"))
+    bc, after = (load_policy(out / "policies" / f"{n}.pt") for n in ("bc_round0_seed0", "random_round1_seed0"))
     assert not torch.equal(bc.obs_mean, after.obs_mean), "round 1 trained on the fragment as well"
 
 
@@ -62,8 +62,10 @@ def test_request_figures_count_latency_recall_and_false_requests():
     rising = np.linspace(0, 1, 11)
     dropped = np.r_[0.0, 0.1, 0.2, 0.3, 0.1, 0.1, 0.1, 0.1]  # falls over the second [3, 4]
     figures = dagger_bench.request_figures(
-        [summary(dropped, requests=[6.0]), summary(dropped), summary(rising), summary(rising, requests=[2.0])],
+        [summary(dropped, requests=[6.0]), summary(dropped), summary(rising), summary(rising, requests=[2.0]),
+         summary(dropped, takeovers=[5.5])],  # the last taken over 1.5 s after its fall: preempted
         lambda s: [r["t_s"] for r in s["requests"]])
     assert (figures["regressive"], figures["caught"], figures["median_latency_s"]) == (2, 1, 2.0)
+    assert figures["preempted"] == 1
     assert (figures["clean"], figures["false_on_clean"]) == (2, 1)
     assert figures["where_truth_failed"] == pytest.approx(0.5), "the request after the drop, not the one on the clean rise"
