@@ -46,10 +46,12 @@ browser:
 
 # Everything but the DDS tests on two pytest-xdist workers (one per core; a file stays on one worker), then the
 # DDS tests (marker `ros`) alone, serially: their live timing must hold beside one busy core (their own CPU hog),
-# not beside two workers and the processes those start. Both parts run; either failing fails the target.
+# not beside two workers and the processes those start. DDS tests in lockstep with the sim (marker `lockstep`:
+# the sim waits for the nodes at every tick, so load only slows them) run in the first part, each worker in its
+# own ROS domain. Both parts run; either failing fails the target.
 test: venv browser
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not ros" test; a=$$?; \
-	$(PY) -m pytest -q -m ros test; b=$$?; test $$a -eq 0 && test $$b -eq 0
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not ros or lockstep" test; a=$$?; \
+	$(PY) -m pytest -q -m "ros and not lockstep" test; b=$$?; test $$a -eq 0 && test $$b -eq 0
 
 bench: venv
 	$(PY) bench/io_bench.py

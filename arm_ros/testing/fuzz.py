@@ -36,6 +36,7 @@ from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE, JOINT_STATE, header, t
 from arm_ros.io.writer import BagWriter, image_msg
 from arm_ros.pipeline.annotation import EpisodeAnnotation
 from arm_ros.testing.load import rss_mb
+from arm_ros.testing.processes import stop
 
 BAD_KINDS = {
     IMAGE: ("image_geometry", "image_encoding", "stamp_zero", "stamp_future"),
@@ -271,7 +272,7 @@ def run_live_fuzz(bag: Path, workdir: Path, publisher: Path, *, plays: int, per_
             samples = _wait(pub, node.pid, started + timeout_s)
             alive = node.poll() is None
         finally:
-            _stop(node)
+            stop(node, timeout=15)
     if pub.returncode != 0:
         raise RuntimeError(f"fuzz publisher failed ({pub.returncode}); node log:\n{log_path.read_text()[-4000:]}")
     return FuzzRun(json.loads(report.read_text()), log_path.read_text(), alive, samples, time.monotonic() - started)
@@ -293,14 +294,6 @@ def _wait(proc: subprocess.Popen, node_pid: int, deadline: float) -> list[float]
     return samples
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @dataclass

@@ -18,6 +18,7 @@ from arm_ros.core.time import NS, stamp_ns
 from arm_ros.pipeline.annotate import AnnotateOptions, annotate
 from arm_ros.pipeline.engine import load_engine
 from arm_ros.testing import load
+from arm_ros.testing.processes import stop
 from arm_ros.testing.synthetic import SyntheticSpec, write_synthetic
 
 pytestmark = pytest.mark.ros
@@ -32,13 +33,9 @@ def start_node(*params: str, module: str = "arm_ros.nodes.reward_node") -> subpr
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+def stopped(proc: subprocess.Popen) -> str:
+    """The node stopped (SIGTERM, then SIGKILL after 10 s); its output."""
+    stop(proc, timeout=10)
     return proc.stdout.read() if proc.stdout else ""
 
 
@@ -88,7 +85,7 @@ def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
     # a generous latency allowance: frames stamped at a tick must reach the node by then, even on a busy CI box
     node = start_node("use_sim_time:=true", "preset:=trossen_aloha", "latency:=0.25")
     try:
-        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
+        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stopped(node)
         engine = load_engine(resolve_model(None))
         sampling = Sampling(rate_hz=engine.cfg.rate_hz, latency_s=0.25)
         (offline,), _ = annotate([bag], tmp_path / "out", engine, trossen,
@@ -101,7 +98,7 @@ def test_offline_equals_online(rclpy_context, tmp_path, trossen, cpu_hog):
             if not any(delivered_late(t / NS, late, sampling) for t in offline.tick_ns):
                 break
     finally:
-        log = stop(node)
+        log = stopped(node)
         listener.destroy_node()
     assert not any(delivered_late(t / NS, late, sampling) for t in offline.tick_ns), (late, "player late every time")
     assert int(ticks[-1]["early_encoded"]) > 0, ticks[-1]
@@ -132,12 +129,12 @@ def test_compressed_bag_played_twice_with_only_sim_time(rclpy_context, tmp_path,
                              mcap=False), sampling=Sampling(rate_hz=engine.cfg.rate_hz))
     ticks = offline.tick_ns[offline.valid]
     try:
-        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
+        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stopped(node)
         for k in (1, 2):
             play(bag)
             assert spin_until(listener, lambda k=k: len(got) >= k * len(ticks), 10), f"play {k}: {len(got)} rewards"
     finally:
-        log = stop(node)
+        log = stopped(node)
         listener.destroy_node()
     assert len(ticks) == 5 and len(got) == 2 * len(ticks), log
     for k in (0, 1):  # one reward per tick of each play, stamped with its newest input (at most max_age old)
@@ -250,7 +247,7 @@ def test_bad_and_missing_inputs_skip_ticks_and_recover(robot, rclpy_context):
         windows = [len(r.window_stamps) for r in rewards[n:]]
         assert 1 in windows[:3] and windows[-1] > 1, windows  # the window restarted with the new episode
     finally:
-        log = stop(node)
+        log = stopped(node)
     for expected in ("stale", "unsupported Image encoding 'yuv422'", "joints ['gripper'] missing",
                      "non-finite joint positions", "is back", "progress reset",
                      "every message dropped (image_encoding); skipping ticks until it recovers"):
@@ -277,7 +274,7 @@ def test_camera_that_stops_for_3_s_skips_ticks_then_starts_a_new_window(robot):
         n_stopped = len(robot.sent["high"])
         robot.publish_for(2.5)
     finally:
-        log = stop(node)
+        log = stopped(node)
     last, back = robot.sent["high"][n_stopped - 1], robot.sent["high"][n_stopped]
     stamps = [stamp_ns(r.header.stamp) for r in rewards]
     assert not [s for s in stamps if last + NS // 2 < s < back], "nothing published with a stale frame"
@@ -310,7 +307,7 @@ def test_a_node_slower_than_its_rate_skips_ahead_instead_of_lagging(robot):
         assert spin_until(robot.node, lambda: robot.node.count_subscribers("/follower_left/joint_states") > 0, 60)
         robot.publish_for(3.0, rate_hz=20.0)
     finally:
-        log = stop(node)
+        log = stopped(node)
     assert len(lags) >= 10, log
     last = ticks[-1]
     assert int(last["behind"]) > 0 and int(last["overruns"]) > 0, last

@@ -17,8 +17,9 @@ from arm_ros.cli import main
 from arm_ros.core.labels import labels_from_progress
 from arm_ros.io.fragments import sidecar_path
 from arm_ros.io.recording import open_recording
+from arm_ros.testing.processes import stop
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.lockstep]
 
 EPISODE = "rollout_drop"
 REACTION_S = 0.5
@@ -34,15 +35,9 @@ def start_node(module: str, out: Path, *params: str) -> tuple[subprocess.Popen, 
         return subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, text=True), out
 
 
-def stop(proc: subprocess.Popen, out: Path) -> str:
-    """SIGTERM: the node finishes the callback it is in (the monitor's log is written there) and exits."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+def stopped(proc: subprocess.Popen, out: Path) -> str:
+    """The node stopped (SIGTERM first: the monitor's log is written in the callback it is in); its output."""
+    stop(proc)
     return out.read_text()
 
 
@@ -62,7 +57,7 @@ def rollout(tmp_path_factory):
             args += ["-p", p]
         done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     finally:
-        outputs = "\n".join(stop(*n) for n in nodes)
+        outputs = "\n".join(stopped(*n) for n in nodes)
     assert done.returncode == 0, f"{done.stdout}\n{done.stderr}\n{outputs}"
     return tmp, json.loads((tmp / f"{EPISODE}.rollout.json").read_text()), log
 

@@ -26,6 +26,7 @@ def small_run(tmp_path_factory):
 
 
 @pytest.mark.ros
+@pytest.mark.lockstep
 def test_every_trigger_has_its_round_and_the_table_its_rows(small_run):
     out, results = small_run
     assert set(results["rows"]) == {"bc_round0", "arm_round1", "random_round1", "truth_round1", "none_round1"}
@@ -37,6 +38,7 @@ def test_every_trigger_has_its_round_and_the_table_its_rows(small_run):
 
 
 @pytest.mark.ros
+@pytest.mark.lockstep
 def test_the_random_takeover_is_cut_weighed_and_trained_on(small_run):
     out, results = small_run
     (summary,) = results["live"]["random_round1"]
