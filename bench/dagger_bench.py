@@ -40,7 +40,9 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from policy_bench import arm, machine, wilson  # noqa: E402  (the AW-BC experiment's helpers)
+from policy_bench import arm, machine, parse_small, wilson  # noqa: E402  (the AW-BC experiment's helpers)
+
+from arm_ros.testing.processes import stop  # noqa: E402
 
 TRIGGERS = ("arm", "random", "truth", "none")
 LIVE = ("arm", "random", "truth")  # the triggers whose rounds roll out live
@@ -84,12 +86,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--model", default=None, help="ARM checkpoint for reward_node and the annotation (default: bundled)")
     p.add_argument("--workers", type=int, default=2, help="processes for recording, training, held-out rollouts")
     p.add_argument("--figure", type=Path, default=None, help="figure (default: OUT/dagger.png)")
-    p.add_argument("--small", action="store_true", help="every step at the smallest scale: " + ", ".join(
-        f"{k} {v}" for k, v in SMALL.items()))
-    args = p.parse_args(argv)
-    if args.small:
-        for k, v in SMALL.items():
-            setattr(args, k, v)
+    args = parse_small(p, argv, SMALL)
     args.figure = args.figure or args.out / "dagger.png"
     return args
 
@@ -184,14 +181,7 @@ class Nodes:
 
     def stop(self) -> None:
         for proc in self.procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop(proc)
 
 
 def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: str, budget_s: float,

@@ -57,14 +57,21 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--truth-awbc", action="store_true",
                    help="also AW-BC on the sim's true progress (an extra reference, not what a user has)")
     p.add_argument("--figure", type=Path, default=None, help="success-rate figure (default: OUT/awbc_policy.png)")
-    p.add_argument("--small", action="store_true", help="every step at the smallest scale: " + ", ".join(
-        f"{k} {v}" for k, v in SMALL.items()))
-    args = p.parse_args(argv)
-    if args.small:
-        for k, v in SMALL.items():
-            setattr(args, k, v)
+    args = parse_small(p, argv, SMALL)
     args.figure = args.figure or args.out / "awbc_policy.png"
     args.weightings = WEIGHTINGS + ((TRUTH_AWBC,) if args.truth_awbc else ())
+    return args
+
+
+def parse_small(p: argparse.ArgumentParser, argv: list[str] | None, small: dict) -> argparse.Namespace:
+    """`p`'s arguments, with `--small` (added here) setting every value in `small`: the bench's every
+    step at the smallest scale, for its test."""
+    p.add_argument("--small", action="store_true", help="every step at the smallest scale: " + ", ".join(
+        f"{k} {v}" for k, v in small.items()))
+    args = p.parse_args(argv)
+    if args.small:
+        for k, v in small.items():
+            setattr(args, k, v)
     return args
 
 
