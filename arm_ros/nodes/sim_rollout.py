@@ -61,6 +61,7 @@ from arm_ros.sim.closed_loop import AtTimes, ClosedLoop, LinkTrigger, Trigger, T
 from arm_ros.sim.record import JOINT_NAMES, START_NS, EpisodeSpec, write_frames, write_joints
 from arm_ros.sim.tasks import get_task
 
+CLOCK_REPEAT_S = 0.1  # wall s between repeats of the last /clock while the sim waits
 DRAIN_CALLBACKS = 20  # after ~/judged, this many callbacks taken without waiting (one each; none ready: no wait)
 KINDS = ("request", "clear", "takeover_start", "takeover_end")  # InterventionEvent.kind, in order
 
@@ -113,6 +114,7 @@ class DdsLink:
         topics |= {t: JointState for t in (*self.preset.state_topics, *self.preset.leader)}
         self.pubs = {t: node.create_publisher(cls, t, qos_profile_sensor_data) for t, cls in topics.items()}
         self.clock = node.create_publisher(Clock, "/clock", 10)
+        self.last_clock: Clock | None = None  # the sim time last published (repeated while waiting)
         self.rewards: list[int] = []  # stamps of the ArmRewards seen (only to say which node is late)
         self.judged: list[int] = []  # the monitor's ~/judged stamps, in order
         self.monitor_sources = 0  # the monitor's ~/reward_publishers: ArmReward publishers it has matched
@@ -170,11 +172,18 @@ class DdsLink:
         self.pace_from = (0, time.monotonic())
 
     def wait(self, done) -> bool:
-        """Spin until done() or wait_s (wall) passed; True if it timed out."""
+        """Spin until done() or wait_s (wall) passed; True if it timed out. While it waits, the last
+        /clock goes out again every CLOCK_REPEAT_S: rclpy's time source takes /clock best-effort,
+        and a node that lost the last one before a lockstep stop would wait for its tick forever."""
         deadline = time.monotonic() + self.p["wait_s"]
+        repeat = time.monotonic() + CLOCK_REPEAT_S
         while not done():
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 return True
+            if self.last_clock is not None and now > repeat:
+                self.clock.publish(self.last_clock)
+                repeat = now + CLOCK_REPEAT_S
             rclpy.spin_once(self.node, timeout_sec=0.02)
         return False
 
@@ -187,6 +196,7 @@ class DdsLink:
         clock = Clock()
         clock.clock.sec, clock.clock.nanosec = t_ns // NS, t_ns % NS
         self.clock.publish(clock)
+        self.last_clock = clock
         write_joints(self, self.preset, env, qpos, t_ns)
         if step * self.dt >= self.next_frame_s - 1e-9:
             self.next_frame_s += 1 / self.p["camera_hz"]
