@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from helpers.dds import spin_until
-from test_reward_node import stop
+from test_reward_node import stopped
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -55,9 +55,9 @@ def test_colcon_build_installs_the_nodes_where_ros2_run_looks(rclpy_context, tmp
     node = subprocess.Popen([str(lib / "reward_node"), "--ros-args", "-p", "preset:=trossen_aloha"], env=env,
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:  # up means: imported from the install, preset and bundled model found in install/arm_ros/share
-        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stop(node)
+        assert spin_until(listener, lambda: listener.count_publishers("/reward_node/reward") > 0, 60), stopped(node)
     finally:
-        log = stop(node)
+        log = stopped(node)
         listener.destroy_node()
     assert "model arm_sim_cnn@" in log, log
     where = subprocess.run([sys.executable, "-c", "import arm_ros.core.resources as r; print(r.__file__); "

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 from helpers.dds import spin_until
-from test_reward_node import FakeRobot, start_node, stop
+from test_reward_node import FakeRobot, start_node, stopped
 
 from arm_ros.model.checkpoint import save_checkpoint
 from arm_ros.testing.models import small_model
@@ -101,7 +101,7 @@ def test_lifecycle_configure_activate_deactivate(robot, tmp_path):
         assert transition(robot.node, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert state(robot.node) == "finalized"
     finally:
-        log = stop(proc)
+        log = stopped(proc)
     assert "cannot configure" in log and "not an arm_ros checkpoint" in log and "Traceback" not in log, log
 
 
