@@ -254,6 +254,7 @@ class ClosedLoop:
         self.last_action: np.ndarray | None = None
         self.command: np.ndarray | None = None  # the policy's command for the step about to act
         self.rows: dict[str, list] = {k: [] for k in (*POLICY_FIELDS, "expert")}
+        self.expert_steps = 0  # control steps the expert has driven (asked every step: not summed anew)
         self.env = _Relayed(episode.env, self._before)
         self.expert_episode = SimEpisode(self.env, episode.dt, episode.ik, episode.truth)  # one truth, one clock
 
@@ -310,7 +311,7 @@ class ClosedLoop:
 
     def budget_left(self) -> float:
         """Expert seconds this rollout may still use."""
-        return self.budget_s - float(np.sum(self.rows["expert"])) * self.episode.dt
+        return self.budget_s - self.expert_steps * self.episode.dt
 
     def _take_over(self, n: int) -> TakeoverRun:
         """The expert drives from here for takeover_s (or to the end of max_s)."""
@@ -325,6 +326,7 @@ class ClosedLoop:
         finally:
             self.expert_driving = False
         self.sampled = True  # every way out of take_over samples the state first
+        self.expert_steps += len(t.actions)
         for i, command in enumerate(t.commands):
             self.rows["command"][first + i] = command
         if len(t.commands):
