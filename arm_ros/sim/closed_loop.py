@@ -80,6 +80,9 @@ class ScriptedPolicy:
                                  transfer.state(physics), step * episode.dt)
         return command_vector(self.commands), action
 
+    def reset(self) -> None:
+        """After a takeover: nothing to drop (the timelines read the scene as it is)."""
+
 
 class CheckpointPolicy:
     """A chunk policy executed as rollout.rollout executes it (privileged state, IK to joints)."""
@@ -331,8 +334,7 @@ class ClosedLoop:
             self.rows["command"][first + i] = command
         if len(t.commands):
             self.command = t.commands[-1]  # what the arms hold if the rollout settles now
-        if hasattr(self.policy, "reset"):
-            self.policy.reset()
+        self.policy.reset()
         return TakeoverRun(round(first * dt, 3), round((first + len(t.actions)) * dt, 3), t.outcome, t.reason, t.stages)
 
     def _settle(self) -> None:
