@@ -10,6 +10,7 @@ discovery.
   latency allowance the tick is `early`: its frames can be encoded before it is due.
 - `ClockWatch`: a step of the ROS clock back by more than a threshold (sim time restarting, a bag
   played again), or forward by more than the threshold beyond the wall time that passed.
+- `ClockReceipts`: on sim time, the /clock value that stood when DDS received a message.
 - `EarlyEncoding`: a tick's frames encoded before the tick is due, and whether the tick may use them.
 - `DropCounts`: the malformed messages the intake dropped, per stream and kind, for /diagnostics.
 - `TickStats`: what /diagnostics reports about the ticks (skipped, overruns, worst latency).
@@ -31,6 +32,7 @@ from arm_ros.core.sampling import Record
 from arm_ros.core.time import NS
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE
 
+CLOCK_HISTORY_S = 10.0  # wall s of /clock receipts kept (ClockReceipts)
 BUFFER_S = 2.0  # records older than max_age + this (receive time) are dropped from the buffers
 RATE_WINDOW_S = 2.0  # arrivals counted for the per-stream rate in /diagnostics
 TRANSPORTS = {"raw": ("", IMAGE), "compressed": ("/compressed", COMPRESSED_IMAGE)}  # suffix, message type
@@ -236,6 +238,35 @@ class ClockWatch:
         if ros_step < -self.threshold_ns:
             return ros_step
         return ros_step - wall_step if ros_step - wall_step > self.threshold_ns else 0
+
+
+class ClockReceipts:
+    """On sim time, the /clock value that stood when DDS received a message: the latest /clock received
+    before it, both receive times from rmw (system clock, in the order one DDS reader thread took them).
+    The node's clock when the callback runs, less how long the message waited, is the same only if the sim
+    ran at the wall clock's pace meanwhile; a sim catching up a slow step runs ahead, and a frame that
+    came in time would be judged late. Thread-safe; CLOCK_HISTORY_S of receipts are kept."""
+
+    def __init__(self, keep_ns: int = round(CLOCK_HISTORY_S * NS)) -> None:
+        self.keep_ns = keep_ns
+        self.lock = threading.Lock()
+        self.receipts: deque[tuple[int, int]] = deque()  # (received_ns, clock_ns), received in order
+
+    def add(self, received_ns: int, clock_ns: int) -> None:
+        with self.lock:
+            if self.receipts and received_ns < self.receipts[-1][0]:
+                return  # out of order (a second /clock publisher's reader thread): the earlier ones stand
+            self.receipts.append((received_ns, clock_ns))
+            while self.receipts[0][0] < received_ns - self.keep_ns:
+                self.receipts.popleft()
+
+    def at(self, received_ns: int) -> int | None:
+        """The /clock value received last at or before `received_ns`; None before the first one kept."""
+        with self.lock:
+            for received, clock in reversed(self.receipts):  # a message is recent: a few steps back
+                if received <= received_ns:
+                    return clock
+        return None
 
 
 def choose_transport(base: str, published: Mapping[str, Iterable[str]]) -> str | None:

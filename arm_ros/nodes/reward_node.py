@@ -3,10 +3,11 @@
 Intake and ticks are apart, so a busy CPU cannot make a frame that arrived in time look late:
 - intake (the executor thread): each stream's subscription (sensor-data QoS, queue depth a
   parameter) stamps a message's arrival with the rmw receive time from its message info, mapped
-  onto the ROS clock, checks it (core.messages, no decoding) and buffers it; nothing else heavy
-  runs there. A malformed message is dropped, never buffered, counted per stream and kind in
-  /diagnostics (`dropped_<kind>`) and logged once per stream and kind; the stream's good messages
-  go on feeding the ticks, and a stream whose every message is dropped goes stale saying why.
+  onto the ROS clock (on sim time, the /clock that stood when DDS received it), checks it
+  (core.messages, no decoding) and buffers it; nothing else heavy runs there. A malformed message
+  is dropped, never buffered, counted per stream and kind in /diagnostics (`dropped_<kind>`) and
+  logged once per stream and kind; the stream's good messages go on feeding the ticks, and a
+  stream whose every message is dropped goes stale saying why.
 - ticks (a worker thread): at tick t (the checkpoint's rate unless `rate_hz` says otherwise,
   evaluated at t + latency) the shared TickSampler picks the causal step from the buffers, the
   Engine encodes it and the CausalScorer reuses the window's past steps. A worker that falls
@@ -37,6 +38,7 @@ from functools import partial
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Empty
 from std_srvs.srv import Trigger
@@ -48,6 +50,7 @@ from arm_ros.core.sampling import Record, Sampling, Tick, TickSampler
 from arm_ros.core.time import NS, stamp_ns
 from arm_ros.nodes.diagnostics import tick_statuses
 from arm_ros.nodes.live import (
+    ClockReceipts,
     ClockWatch,
     DropCounts,
     EarlyEncoding,
@@ -67,6 +70,7 @@ from arm_ros.pipeline.scorer import CausalScorer
 
 CHECK_PERIOD_S = 0.01  # the worker looks at the clock at least this often (clock jumps, the first anchor)
 DISCOVERY_PERIOD_S = 1.0  # how often undecided camera transports are looked up in the ROS graph
+CLOCK_QUEUE_DEPTH = 100  # /clock messages queued for ClockReceipts (a sim publishes one per step)
 WAIT_LOG_S = 5.0  # while a stream has no message yet, say so this often
 INTAKE_WAIT_S = 1.0  # a due tick waits at most this long (ROS time) for the intake to pass it (`intake_now`)
 
@@ -155,6 +159,8 @@ class LiveReward:
         self.stats, self.problems = TickStats(), {}  # problems: stream -> problem logged once until it clears
         self.drops = DropCounts()  # malformed messages the intake dropped
         self.intake_ns = 0  # the latest receive time (ROS clock) of a message the intake has taken in
+        self.sim_time = bool(node.get_parameter("use_sim_time").value)
+        self.clock_receipts = ClockReceipts()
         self.resets: queue.SimpleQueue[bool] = queue.SimpleQueue()  # for the worker: True = also the schedule
         self.outputs = RewardOutputs(node)
         self.service = node.create_service(Trigger, "~/reset", self.on_reset)
@@ -177,6 +183,9 @@ class LiveReward:
         """Subscribe (a fresh episode) and start ticking."""
         self.buffers.clear()
         self.resets.put(True)
+        if self.sim_time:  # before the streams: the executor takes a /clock before a frame received after it
+            self.subs["clock"] = self.node.create_subscription(Clock, "/clock", self.on_clock,
+                                                               sensor_qos(CLOCK_QUEUE_DEPTH))
         self.cameras.subscribe(self.on_message, sensor_qos(self.p["camera_queue_depth"]))
         for src in self.preset.state:
             self.subs[src.topic] = self.node.create_subscription(JointState, src.topic, partial(
@@ -231,8 +240,10 @@ class LiveReward:
         if transport is not None and not self.cameras.accepts(key, transport):
             return
         received = info.get("received_timestamp") or 0  # rmw receive time (system clock), 0 if unknown
+        on_sim = self.clock_receipts.at(received) if self.sim_time and received else None
         dwell = max(0, time.time_ns() - received) if received else 0  # how long it waited for this callback
-        rec = Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell, msg=msg)
+        rec = Record(stamp_ns=stamp_ns(msg.header.stamp), recv_ns=now - dwell if on_sim is None else min(now, on_sim),
+                     msg=msg)
         self.intake_ns = max(self.intake_ns, rec.recv_ns)
         problem = self.sampler.check(key, msg, rec.stamp_ns, rec.recv_ns)
         if problem is None:
@@ -240,6 +251,10 @@ class LiveReward:
         elif self.drops.add(key, problem.kind, rec.recv_ns):
             self.log.warning(f"dropping malformed messages on {self.topics[key]} ({problem.kind}): {problem.text}; "
                              f"counted in /diagnostics as dropped_{problem.kind}, logged once")
+
+    def on_clock(self, msg: Clock, info: Mapping[str, int]) -> None:
+        if info.get("received_timestamp"):
+            self.clock_receipts.add(info["received_timestamp"], stamp_ns(msg.clock))
 
     def discover(self) -> None:
         """Timer: settle cameras whose transport now shows in the graph; say what is still missing."""

@@ -13,8 +13,9 @@ has judged that tick's ArmReward (its ~/judged stamp), then reads the monitor's 
 ~/intervention_needed: a request standing there starts the expert at the next control
 step. So what ARM says, and when the expert answers, does not depend on CPU load; `reaction_s` is the
 person's reaction time (more than reward_node's latency, else its tick can never be due). The sim
-never runs faster than `realtime_factor` times the wall clock: faster, the nodes' receive times (the
-sim clock less the wall time a message waited) would run ahead of the stamps.
+never runs faster than `realtime_factor` times the wall clock, step by step: a slow step (a render,
+a lockstep wait) is not caught up on, so the sim clock never races ahead of a message in flight
+(reward_node takes a frame's arrival from the /clock received before it, which holds either way).
 
 TRIGGER: what starts a takeover is the monitor's request (`trigger:=monitor`), or, for the DAgger
 benchmark's comparison rows, the sim's truth (`truth`), moments fixed in advance (`at:T1,T2,...`) or
@@ -130,7 +131,7 @@ class DdsLink:
         self.next_tick = 0  # the tick whose reaction point comes next
         self.next_frame_s = 0.0
         self.seen = {"requested": False, "takeover_open": False}  # as of the latest lockstep point
-        self.pace_from = (0, time.monotonic())  # (step, wall time) the real-time cap counts from
+        self.last_step = time.monotonic()  # wall time the previous control step went out
 
     def on_judged(self, msg: Time) -> None:
         if not self.judged or stamp_ns(msg) > self.judged[-1]:
@@ -169,7 +170,7 @@ class DdsLink:
             raise ArmError(f"after {self.p['wait_s']:g} s nobody on {', '.join(late)}: start reward_node and "
                            "intervention_monitor (preset trossen_aloha, use_sim_time:=true, takeover_source:=leader)")
         time.sleep(MATCH_SETTLE_S)
-        self.pace_from = (0, time.monotonic())
+        self.last_step = time.monotonic()
 
     def wait(self, done) -> bool:
         """Spin until done() or wait_s (wall) passed; True if it timed out. While it waits, the last
@@ -191,7 +192,7 @@ class DdsLink:
     def step(self, step: int, env, qpos, leader) -> None:
         """Publish control step `step` (clock first: the nodes stamp arrivals on it), then, at a tick's
         reaction point, wait in lockstep."""
-        self.pace(step)
+        self.pace()
         t_ns = START_NS + round(step * self.dt * NS)
         clock = Clock()
         clock.clock.sec, clock.clock.nanosec = t_ns // NS, t_ns % NS
@@ -208,7 +209,6 @@ class DdsLink:
         if t_ns >= tick_ns + round(self.p["reaction_s"] * NS):
             self.lockstep(tick_ns)
             self.next_tick += 1
-            self.pace_from = (step + 1, time.monotonic())
 
     def write(self, topic: str, t_ns: int, msg: object) -> None:
         """One message to the bag and over DDS, serialised once (record.py's writers call this)."""
@@ -216,12 +216,13 @@ class DdsLink:
         self.bag.write_raw(topic, msg.__msgtype__, t_ns, raw)
         self.pubs[topic].publish(bytes(raw))
 
-    def pace(self, step: int) -> None:
-        """The real-time cap, counted from the latest lockstep wait (a wait is not caught up on)."""
-        first, wall = self.pace_from
-        ahead = wall + (step - first) * self.dt / self.p["realtime_factor"] - time.monotonic()
-        if ahead > 0:
+    def pace(self) -> None:
+        """The real-time cap: this step goes out dt / realtime_factor (wall) after the previous one, or at
+        once if that one took longer (what it lost is not caught up on)."""
+        due = self.last_step + self.dt / self.p["realtime_factor"]
+        if (ahead := due - time.monotonic()) > 0:
             time.sleep(ahead)
+        self.last_step = time.monotonic()
 
     def lockstep(self, tick_ns: int) -> None:
         """Until the monitor has judged reward_node's tick at tick_ns; then what the monitor says, as of

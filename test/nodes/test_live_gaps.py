@@ -10,7 +10,15 @@ from arm_ros.core.sampling import Record
 from arm_ros.core.time import NS
 from arm_ros.io.typestore import COMPRESSED_IMAGE, IMAGE
 from arm_ros.model.checkpoint import save_checkpoint
-from arm_ros.nodes.live import ClockWatch, DropCounts, EarlyEncoding, StreamBuffers, TickSchedule, choose_transport
+from arm_ros.nodes.live import (
+    ClockReceipts,
+    ClockWatch,
+    DropCounts,
+    EarlyEncoding,
+    StreamBuffers,
+    TickSchedule,
+    choose_transport,
+)
 from arm_ros.pipeline.annotate import AnnotateOptions, causal_predictions, mimo_predictions
 from arm_ros.pipeline.annotation import EpisodeAnnotation, reward_messages
 from arm_ros.pipeline.cache import EpisodeSteps
@@ -208,3 +216,18 @@ def test_buffers_anchor_where_a_late_first_message_counts():
     b.add("arm", Record(stamp_ns=10 * NS, recv_ns=10 * NS + 2 * MS), now_ns=10 * NS + 2 * MS)
     b.add("cam", Record(stamp_ns=10 * NS, recv_ns=10 * NS + 300 * MS), now_ns=10 * NS + 300 * MS)
     assert b.anchor_ns() == 10 * NS + 250 * MS
+
+
+def test_clock_receipts_give_the_clock_that_stood_when_a_message_came():
+    r = ClockReceipts(keep_ns=10 * NS)
+    assert r.at(5 * NS) is None  # before the first /clock: the node's own clock, less the wait
+    r.add(100 * NS, 20 * NS)
+    r.add(100 * NS + 10 * MS, 20 * NS + 20 * MS)
+    r.add(100 * NS + 12 * MS, 21 * NS)  # a sim catching up a slow step: 1 s of sim time in 2 ms
+    assert r.at(100 * NS + 5 * MS) == 20 * NS  # received before the catch-up: on time, whenever it is read
+    assert r.at(100 * NS + 12 * MS) == 21 * NS
+    assert r.at(99 * NS) is None
+    r.add(100 * NS + 11 * MS, 30 * NS)  # out of order: ignored, the receipts stay sorted
+    assert r.at(200 * NS) == 21 * NS  # a paused sim: its last /clock stands
+    r.add(120 * NS, 22 * NS)  # 20 s later: the receipts more than 10 s older are gone, the latest kept
+    assert r.at(105 * NS) is None and r.at(121 * NS) == 22 * NS

@@ -315,6 +315,67 @@ def test_a_node_slower_than_its_rate_skips_ahead_instead_of_lagging(robot):
     assert "due ticks skipped to stay current" in log, log
 
 
+def test_on_sim_time_a_frame_that_waited_while_the_clock_ran_on_arrived_in_time(rclpy_context, trossen):
+    """The node's intake in this process, spun only when the test says, over real DDS: frames received at
+    sim time T wait in their queue while the sim publishes 0.5 s more of /clock (catching up a slow step).
+    Their arrival is T, the /clock received before them; the node's clock when they are taken, less the
+    few ms they waited, would make them 0.49 s late, past the 50 ms latency allowance, and the tick stale."""
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from arm_ros.core.presets import CAMERAS
+    from arm_ros.nodes.params import declare
+    from arm_ros.nodes.reward_node import PARAMS, LiveReward
+
+    sim = rclpy_context.create_node("test_sim_publisher")
+    robot, clock = FakeRobot(sim, trossen), sim.create_publisher(Clock, "/clock", 10)
+    node = rclpy_context.create_node("test_reward_intake", parameter_overrides=[
+        Parameter("use_sim_time", value=True), Parameter("preset", value="trossen_aloha"),
+        Parameter("transport", value="raw")])
+    live = LiveReward(node, declare(node, PARAMS))
+    live.activate()
+    t0 = 100 * NS
+
+    def tick(t_ns: int, frames: bool) -> None:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = t_ns // NS, t_ns % NS
+        clock.publish(msg)
+        stamp = msg.clock
+        for cam, pub in robot.cams.items():
+            if frames:
+                img = robot.Image(height=48, width=64, encoding="rgb8", step=64 * 3, data=bytes(48 * 64 * 3))
+                img.header.stamp = stamp
+                pub.publish(img)
+        for src, pub in zip(trossen.state, robot.arms):
+            js = robot.JointState(name=list(src.names), position=[0.1] * len(src.names))
+            js.header.stamp = stamp
+            pub.publish(js)
+
+    try:
+        topics = [trossen.cameras[c] for c in CAMERAS] + [s.topic for s in trossen.state] + ["/clock"]
+        pubs = [clock, *robot.cams.values(), *robot.arms]
+        assert spin_until(node, lambda: all(node.count_publishers(t) for t in topics)
+                          and all(p.get_subscription_count() for p in pubs)
+                          and clock.get_subscription_count() == 2, 30)  # the node's time source, its intake
+        warm, deadline = t0 - 2 * NS, time.monotonic() + 30
+        while not all(live.buffers.snapshot()[c] for c in CAMERAS):  # a best-effort reader drops what comes
+            assert time.monotonic() < deadline, "no frame reached the intake"  # before it has matched
+            tick(warm, frames=True)
+            spin_until(node, lambda: False, 0.1)
+        tick(t0, frames=True)
+        for k in range(1, 26):  # 0.5 s of sim time in a burst, the frames still waiting
+            tick(t0 + k * 20 * NS // 1000, frames=False)
+        latest = lambda c: live.buffers.snapshot()[c][-1]  # noqa: E731
+        assert spin_until(node, lambda: all(latest(c).stamp_ns == t0 for c in CAMERAS), 10)
+        arrivals = [latest(c).recv_ns - t0 for c in CAMERAS]
+        assert node.get_clock().now().nanoseconds >= t0 + 100 * NS // 1000, "the node's clock ran on"
+        assert all(0 <= a <= live.sampling.latency_ns for a in arrivals), [a / NS for a in arrivals]
+    finally:
+        live.destroy()
+        node.destroy_node()
+        sim.destroy_node()
+
+
 def test_help_and_a_parameter_out_of_range():
     help_ = subprocess.run([sys.executable, "-m", "arm_ros.nodes.reward_node", "--help"], capture_output=True,
                            text=True, timeout=60)
