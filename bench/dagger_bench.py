@@ -83,11 +83,24 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--height", type=int, default=96, help="camera height (default: 96; 4:3 as the bundled "
                    "model's frames, which it sees at 96x72)")
     p.add_argument("--camera-hz", type=float, default=2.0, help="camera rate, demos and rollouts (default: 2)")
+    p.add_argument("--triggers", default=",".join(TRIGGERS), help="the rows to run, a subset of "
+                   f"{','.join(TRIGGERS)} with arm in it (random takes as many takeovers as ARM, none as many "
+                   "seconds; default: all)")
+    p.add_argument("--monitor", nargs="*", default=[], metavar="NAME:=VALUE", help="intervention_monitor "
+                   "parameters for every live rollout, e.g. stagnant_s:=4 (default: the monitor's own)")
     p.add_argument("--model", default=None, help="ARM checkpoint for reward_node and the annotation (default: bundled)")
     p.add_argument("--workers", type=int, default=2, help="processes for recording, training, held-out rollouts")
     p.add_argument("--figure", type=Path, default=None, help="figure (default: OUT/dagger.png)")
     args = parse_small(p, argv, SMALL)
     args.figure = args.figure or args.out / "dagger.png"
+    asked = args.triggers.split(",")
+    if unknown := [t for t in asked if t not in TRIGGERS]:
+        p.error(f"--triggers: unknown {unknown}; the triggers are {', '.join(TRIGGERS)}")
+    if "arm" not in asked:
+        p.error(f"--triggers needs arm (the others follow its takeovers and seconds): got {args.triggers}")
+    args.triggers = [t for t in TRIGGERS if t in asked]
+    if bad := [m for m in args.monitor if ":=" not in m]:
+        p.error(f"--monitor takes NAME:=VALUE, got {bad}")
     return args
 
 
@@ -161,13 +174,13 @@ def train_one(out: str, trigger: str, round_: int, args: dict, seed: int = 0) ->
 class Nodes:
     """reward_node and intervention_monitor for one rollout, each in its own process (output to a file)."""
 
-    def __init__(self, folder: Path, episode: str, model: str | None) -> None:
+    def __init__(self, folder: Path, episode: str, model: str | None, monitor_params: list[str]) -> None:
         self.log = folder / f"{episode}.interventions.parquet"
         reward = ["use_sim_time:=true", "preset:=trossen_aloha", "transport:=compressed", "threads:=1"]
         if model:
             reward.append(f"model_path:={model}")
         monitor = ["use_sim_time:=true", "preset:=trossen_aloha", "takeover_source:=leader", f"log_path:={self.log}",
-                   f"episode:={episode}"]
+                   f"episode:={episode}", *monitor_params]
         self.procs = [self._start("reward_node", folder / f"{episode}.reward_node.txt", reward),
                       self._start("intervention_monitor", folder / f"{episode}.monitor.txt", monitor)]
 
@@ -187,7 +200,7 @@ class Nodes:
 def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: str, budget_s: float,
                  args: argparse.Namespace) -> dict:
     """One rollout over DDS with fresh nodes; its summary (sim_rollout's rollout.json)."""
-    nodes = Nodes(folder, episode, args.model)
+    nodes = Nodes(folder, episode, args.model, args.monitor)
     try:
         params = [f"policy:={policy}", f"seed:={seed}", f"max_s:={args.live_max_s}", f"takeover_s:={args.takeover_s}",
                   f"trigger:={trigger}", f"budget_s:={max(budget_s, 0.0)}", "policy_data:=true", "ensemble:=true",
@@ -386,6 +399,8 @@ def figure(rows: dict, path: Path, subtitle: str) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
     for trigger, colour in zip(TRIGGERS, ("#2ca02c", "#999999", "#ff7f0e", "#1f77b4")):
         pts = [start] + sorted((r for r in rows.values() if r["trigger"] == trigger and r["round"]), key=lambda r: r["round"])
+        if len(pts) == 1:
+            continue  # a row not run (--triggers)
         x = [p["expert_s_total"] if p["round"] else 0.0 for p in pts]
         y = np.array([100 * p["success"] for p in pts])
         err = np.array([[100 * (p["success"] - p["ci95"][0]), 100 * (p["ci95"][1] - p["success"])] for p in pts]).T
@@ -437,17 +452,18 @@ def main(argv: list[str] | None = None) -> int:
         used = [sum(len(s["takeovers"]) for s in live[("arm", r)]), sum(s["expert_s"] for s in live[("arm", r)])]
         k = used[0] if args.random_takeovers is None else args.random_takeovers
         moments = random_moments(np.random.default_rng(r), k, args.rollouts, args.live_max_s)
-        live[("random", r)] = run_round(args, "random", r, current["random"], moments)
-        live[("truth", r)] = run_round(args, "truth", r, current["truth"], None)
+        for t in [t for t in ("random", "truth") if t in args.triggers]:
+            live[(t, r)] = run_round(args, t, r, current[t], moments if t == "random" else None)
         timings["live"] += time.perf_counter() - t0
-        for t in LIVE:
+        for t in [t for t in LIVE if t in args.triggers]:
             seconds[(t, r)] = sum(s["expert_s"] for s in live[(t, r)])
-        seconds[("none", r)] = clean_demos(args, r, used[1])
-        jobs = [(str(args.out), t, r, train_args, s) for t in TRIGGERS for s in range(args.train_seeds)]
+        if "none" in args.triggers:
+            seconds[("none", r)] = clean_demos(args, r, used[1])
+        jobs = [(str(args.out), t, r, train_args, s) for t in args.triggers for s in range(args.train_seeds)]
         for (_, t, _, _, s), path in zip(jobs, map_processes(train_one, *zip(*jobs), workers=args.workers)):
             policies.setdefault((t, r), []).append(path)
-        current = {t: policies[(t, r)][0] for t in TRIGGERS}
-        print(f"[round {r}] expert s: " + ", ".join(f"{t} {seconds[(t, r)]:.1f}" for t in TRIGGERS), flush=True)
+        current = {t: policies[(t, r)][0] for t in args.triggers}
+        print(f"[round {r}] expert s: " + ", ".join(f"{t} {seconds[(t, r)]:.1f}" for t in args.triggers), flush=True)
     t0 = time.perf_counter()
     seeds = list(range(1000, 1000 + args.eval_seeds))
     evaluated = evaluate(sorted({p for paths in policies.values() for p in paths}), seeds, workers=args.workers,

@@ -71,3 +71,13 @@ def test_request_figures_count_latency_recall_and_false_requests():
     assert figures["preempted"] == 1
     assert (figures["clean"], figures["false_on_clean"]) == (2, 1)
     assert figures["where_truth_failed"] == pytest.approx(0.5), "the request after the drop, not the one on the clean rise"
+
+
+def test_a_subset_of_triggers_needs_arm_and_monitor_parameters_their_form(tmp_path, capsys):
+    args = dagger_bench.parse(["--out", str(tmp_path), "--triggers", "random,arm", "--monitor", "stagnant_s:=4"])
+    assert args.triggers == ["arm", "random"] and args.monitor == ["stagnant_s:=4"]
+    for bad, said in ((["--triggers", "random"], "needs arm"), (["--triggers", "arm,oracle"], "unknown ['oracle']"),
+                      (["--monitor", "stagnant_s=4"], "NAME:=VALUE")):
+        with pytest.raises(SystemExit):
+            dagger_bench.parse(["--out", str(tmp_path), *bad])
+        assert said in capsys.readouterr().err
