@@ -181,8 +181,9 @@ class Nodes:
             reward.append(f"model_path:={model}")
         monitor = ["use_sim_time:=true", "preset:=trossen_aloha", "takeover_source:=leader", f"log_path:={self.log}",
                    f"episode:={episode}", *monitor_params]
-        self.procs = [self._start("reward_node", folder / f"{episode}.reward_node.txt", reward),
-                      self._start("intervention_monitor", folder / f"{episode}.monitor.txt", monitor)]
+        self.outs = [folder / f"{episode}.reward_node.txt", folder / f"{episode}.monitor.txt"]
+        self.procs = [self._start("reward_node", self.outs[0], reward),
+                      self._start("intervention_monitor", self.outs[1], monitor)]
 
     @staticmethod
     def _start(node: str, out: Path, params: list[str]) -> subprocess.Popen:
@@ -195,6 +196,11 @@ class Nodes:
     def stop(self) -> None:
         for proc in self.procs:
             stop(proc)
+
+    def died(self) -> str:
+        """The last line of each node that exited before it was stopped (a bad parameter, say)."""
+        return "; ".join(out.read_text().strip().splitlines()[-1] for proc, out in zip(self.procs, self.outs)
+                         if proc.poll() is not None and out.read_text().strip())
 
 
 def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: str, budget_s: float,
@@ -210,10 +216,12 @@ def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: st
         for p in params:
             cmd += ["-p", p]
         done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=args.live_max_s * 20 + 300)
+        died = nodes.died()
     finally:
         nodes.stop()
     if done.returncode != 0:
-        raise RuntimeError(f"sim_rollout {episode} failed ({done.returncode}): {done.stderr[-2000:]}")
+        raise RuntimeError(f"sim_rollout {episode} failed ({done.returncode}): {done.stderr[-2000:]}"
+                           + (f"\nnodes that exited: {died}" if died else ""))
     return json.loads((folder / f"{episode}.rollout.json").read_text())
 
 
@@ -250,7 +258,7 @@ def run_round(args: argparse.Namespace, trigger: str, round_: int, policy: str, 
         summaries.append(s)
         print(f"  {trigger} round {round_} {episode}: {'success' if s['success'] else 'failure'}, "
               f"{len(s['takeovers'])} takeovers, expert {s['expert_s']:g} s, {len(s['requests'])} ARM requests, "
-              f"{time.perf_counter() - t0:.0f} s", flush=True)
+              f"{len(s['skipped_ticks'])} ticks skipped, {time.perf_counter() - t0:.0f} s", flush=True)
         annotation = None
         if s["takeovers"] and takeovers_logged(folder / f"{episode}.interventions.parquet"):
             cut = folder / "cut" / episode

@@ -198,9 +198,10 @@ class TickStats:
     compute_s: float = 0.0  # evaluation time of the last tick
     worst_compute_s: float = 0.0
     early_used: int = 0  # published ticks whose frames were encoded early (none arrived after)
+    last_tick_ns: int = 0  # the instant of the last tick evaluated, published or skipped
 
-    def finished(self, compute_s: float, period_s: float) -> None:
-        self.ticks += 1
+    def finished(self, t_ns: int, compute_s: float, period_s: float) -> None:
+        self.ticks, self.last_tick_ns = self.ticks + 1, t_ns
         self.compute_s, self.worst_compute_s = compute_s, max(self.worst_compute_s, compute_s)
         self.overran = compute_s > period_s
         self.overruns += self.overran
@@ -217,7 +218,8 @@ class TickStats:
         return [("ticks", str(self.ticks)), ("skipped", str(self.invalid)), ("behind", str(self.behind)),
                 ("overruns", str(self.overruns)), ("tick_latency_s", f"{self.latency_s:.3f}"),
                 ("worst_tick_latency_s", f"{self.worst_latency_s:.3f}"), ("compute_s", f"{self.compute_s:.3f}"),
-                ("worst_compute_s", f"{self.worst_compute_s:.3f}"), ("early_encoded", str(self.early_used))]
+                ("worst_compute_s", f"{self.worst_compute_s:.3f}"), ("early_encoded", str(self.early_used)),
+                ("last_tick_ns", str(self.last_tick_ns))]
 
 
 class ClockWatch:

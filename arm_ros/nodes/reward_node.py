@@ -350,7 +350,7 @@ class LiveReward:
             self.compute(tick)
         else:
             self.skip(tick)
-        self.stats.finished(time.monotonic() - started, self.sampling.period_ns / NS)
+        self.stats.finished(t_ns, time.monotonic() - started, self.sampling.period_ns / NS)
         self.outputs.diagnostics(tick_statuses(self.node.get_name(), {k: self.topics[k] for k in self.keys},
                                                self.buffers, t_ns, self.sampling.max_age_s, self.stats, self.problems,
                                                self.drops))

@@ -11,7 +11,9 @@ sees the takeover from leader motion; while the policy drives, the leader topics
 LOCKSTEP: at `reaction_s` past each reward tick (t0 + k / tick_hz), the sim stops until the monitor
 has judged that tick's ArmReward (its ~/judged stamp), then reads the monitor's latched
 ~/intervention_needed: a request standing there starts the expert at the next control
-step. So what ARM says, and when the expert answers, does not depend on CPU load; `reaction_s` is the
+step. A tick that reward_node skips (a stale or bad stream; its /diagnostics name the last tick it
+evaluated) has nothing to judge: the sim goes on, and the summary lists it. So what ARM says, and
+when the expert answers, does not depend on CPU load; `reaction_s` is the
 person's reaction time (more than reward_node's latency, else its tick can never be due). The sim
 never runs faster than `realtime_factor` times the wall clock, step by step: a slow step (a render,
 a lockstep wait) is not caught up on, so the sim clock never races ahead of a message in flight
@@ -26,8 +28,9 @@ nodes run and judge the same either way, and the monitor logs each takeover from
 Writes `<out_dir>/<episode>` (rosbag2 MCAP, everything published but /clock: `arm cut` with the
 monitor's log cuts the takeovers from it) and `<episode>.rollout.json` (success by the sim's truth,
 the 1 Hz truth progress, the takeovers in sim seconds, the expert's seconds, the monitor's requests
-and events, the ticks seen) and, with `policy_data`, `<episode>.policy.npz` (every control step as
-the recorder's policy sidecar, with who drove: the expert's steps are the DAgger round's new samples).
+and events, the ticks judged and those reward_node skipped) and, with `policy_data`,
+`<episode>.policy.npz` (every control step as the recorder's policy sidecar, with who drove: the
+expert's steps are the DAgger round's new samples).
 
     python -m arm_ros.nodes.sim_rollout --ros-args -p policy:=scripted:drop -p seed:=3 -p out_dir:=rollouts
 """
@@ -40,6 +43,7 @@ from pathlib import Path
 import rclpy
 from arm_ros_msgs.msg import ArmReward, InterventionEvent
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
@@ -116,7 +120,9 @@ class DdsLink:
         self.pubs = {t: node.create_publisher(cls, t, qos_profile_sensor_data) for t, cls in topics.items()}
         self.clock = node.create_publisher(Clock, "/clock", 10)
         self.last_clock: Clock | None = None  # the sim time last published (repeated while waiting)
-        self.rewards: list[int] = []  # stamps of the ArmRewards seen (only to say which node is late)
+        self.rewards: list[int] = []  # stamps of the ArmRewards seen (a tick evaluated without one was skipped)
+        self.evaluated = 0  # reward_node's last tick evaluated, published or skipped (its /diagnostics)
+        self.skipped: list[int] = []  # the ticks reward_node skipped (a stale or bad stream): nothing to judge
         self.judged: list[int] = []  # the monitor's ~/judged stamps, in order
         self.monitor_sources = 0  # the monitor's ~/reward_publishers: ArmReward publishers it has matched
         self.needed, self.events = False, []
@@ -124,6 +130,9 @@ class DdsLink:
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(ArmReward, p["reward_topic"], lambda m: self.rewards.append(stamp_ns(m.header.stamp)), 100)
         node.create_subscription(Time, f"{monitor}/judged", self.on_judged, latched)
+        reward_node = p["reward_topic"].rstrip("/").rsplit("/", 2)[-2]  # /reward_node/reward -> reward_node
+        self.ticks_status = f"{reward_node}: ticks"  # its status in /diagnostics
+        node.create_subscription(DiagnosticArray, "/diagnostics", self.on_diagnostics, 100)
         node.create_subscription(UInt32, f"{monitor}/reward_publishers", self.on_sources, latched)
         node.create_subscription(Bool, f"{monitor}/intervention_needed", self.on_needed, latched)
         node.create_subscription(InterventionEvent, f"{monitor}/events", self.events.append, 100)
@@ -136,6 +145,12 @@ class DdsLink:
     def on_judged(self, msg: Time) -> None:
         if not self.judged or stamp_ns(msg) > self.judged[-1]:
             self.judged.append(stamp_ns(msg))
+
+    def on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == self.ticks_status:
+                last = next((v.value for v in status.values if v.key == "last_tick_ns"), "0")
+                self.evaluated = max(self.evaluated, int(last))
 
     def on_sources(self, msg: UInt32) -> None:
         self.monitor_sources = msg.data
@@ -225,17 +240,28 @@ class DdsLink:
         self.last_step = time.monotonic()
 
     def lockstep(self, tick_ns: int) -> None:
-        """Until the monitor has judged reward_node's tick at tick_ns; then what the monitor says, as of
-        this tick."""
-        half = self.period_ns // 2
-        if self.wait(lambda: bool(self.judged) and self.judged[-1] > tick_ns - half):
-            at = f"sim time {(tick_ns - START_NS) / NS:g} s"
-            if any(s > tick_ns - half for s in self.rewards):
+        """Until the monitor has judged reward_node's tick at tick_ns, or reward_node says it skipped the
+        tick (its /diagnostics name it evaluated, and no ArmReward came before them: a reward goes out
+        before the node's diagnostics); then what the monitor says, as of this tick."""
+        since = tick_ns - self.period_ns // 2  # a reward's stamp is its newest frame's, up to max_age before the tick
+
+        def judged() -> bool:
+            return bool(self.judged) and self.judged[-1] >= since
+
+        def skipped() -> bool:
+            return self.evaluated >= since and not any(s >= since for s in self.rewards)
+
+        at = f"sim time {(tick_ns - START_NS) / NS:g} s"
+        if self.wait(lambda: judged() or skipped()):
+            if any(s >= since for s in self.rewards):
                 raise ArmError(f"the intervention monitor did not judge reward_node's tick at {at} within "
                                f"{self.p['wait_s']:g} s ({self.p['monitor']}/judged)")
             raise ArmError(f"reward_node published no tick for {at} within {self.p['wait_s']:g} s (is it on preset "
                            f"trossen_aloha with use_sim_time:=true, ticking at tick_hz {self.p['tick_hz']:g} with a "
                            f"latency under reaction_s {self.p['reaction_s']:g}?)")
+        if not judged():
+            self.skipped.append(tick_ns)
+            self.node.get_logger().warning(f"reward_node skipped its tick at {at} (see its log): nothing to judge")
         for _ in range(DRAIN_CALLBACKS):  # the events and request it published before ~/judged, taken in
             rclpy.spin_once(self.node, timeout_sec=0)
         kinds = [e.kind for e in self.events]
@@ -250,7 +276,7 @@ class DdsLink:
         events = [{"kind": KINDS[e.kind], "t_s": sim_s(stamp_ns(e.header.stamp)), "reason": e.reason,
                    "progress": round(float(e.progress), 4)} for e in self.events]
         return {"requests": [e for e in events if e["kind"] == KINDS[REQUEST]], "monitor_events": events,
-                "ticks": [sim_s(t) for t in self.judged]}
+                "ticks": [sim_s(t) for t in self.judged], "skipped_ticks": [sim_s(t) for t in self.skipped]}
 
 
 def trigger(spec: str, reaction_s: float) -> Trigger:

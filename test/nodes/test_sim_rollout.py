@@ -109,6 +109,28 @@ def test_the_takeover_is_logged_cut_and_annotated(rollout):
     assert len(weights["weight"]) > 0
 
 
+def test_a_tick_reward_node_skips_does_not_stop_the_lockstep(tmp_path):
+    """Frames every 2 s, ticks every second, max_age 0.5 s: reward_node skips every odd tick (stale
+    cameras) and publishes nothing for it; its /diagnostics say it evaluated the tick, so the sim goes on
+    instead of waiting wait_s for a judgement that cannot come, and the summary lists the skipped ticks."""
+    nodes = [start_node("arm_ros.nodes.reward_node", tmp_path / "reward_node.txt", "use_sim_time:=true",
+                        "preset:=trossen_aloha", "transport:=compressed", "threads:=1"),
+             start_node("arm_ros.nodes.intervention_monitor", tmp_path / "monitor.txt", "use_sim_time:=true",
+                        "preset:=trossen_aloha", "takeover_source:=leader", f"log_path:={tmp_path / 'log.parquet'}")]
+    try:
+        args = [sys.executable, "-m", "arm_ros.nodes.sim_rollout", "--ros-args"]
+        for p in ("policy:=scripted:success", "max_s:=6.0", "camera_hz:=0.5", "width:=64", "height:=48",
+                  "trigger:=none", f"out_dir:={tmp_path}", "episode:=sparse"):
+            args += ["-p", p]
+        done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    finally:
+        outputs = "\n".join(stopped(*n) for n in nodes)
+    assert done.returncode == 0, f"{done.stdout}\n{done.stderr}\n{outputs}"
+    summary = json.loads((tmp_path / "sparse.rollout.json").read_text())
+    assert summary["skipped_ticks"] == [1.0, 3.0, 5.0] and summary["ticks"] == [0.0, 2.0, 4.0], summary
+    assert "reward_node skipped its tick at sim time 1 s" in done.stderr + done.stdout
+
+
 @pytest.mark.parametrize("param, starts, names", [
     ("policy:=scripted:fly", "sim_rollout: policy scripted:fly: the transfer task's variants are success, drop", ""),
     ("trigger:=sometimes", "sim_rollout: trigger 'sometimes': give monitor, truth, none or at:T1,T2", ""),
