@@ -35,6 +35,7 @@ class RolloutResult:
     drops: int
     steps: int
     max_reward: int  # gym-aloha's own stage reward (4 = transferred)
+    unstable: bool = False  # the policy drove the physics invalid (MuJoCo's bad accelerations): ended there
 
 
 def count_drops(flags: np.ndarray, cube_z: np.ndarray) -> int:
@@ -97,7 +98,10 @@ def command_action(ik, qpos: np.ndarray, command: np.ndarray) -> np.ndarray:
 
 def rollout(policy, seed: int, max_s: float = 25.0, rig: str = "default", replan: int = 5,
             ensemble: bool = False) -> RolloutResult:
-    """One closed-loop episode from evaluation seed `seed`'s cube pose, scored by the sim's truth."""
+    """One closed-loop episode from evaluation seed `seed`'s cube pose, scored by the sim's truth. A policy
+    that drives the physics invalid ends its episode there, scored as it stood (a failure, unless done)."""
+    from dm_control.rl.control import PhysicsError
+
     from arm_ros.sim.policy import observation
     from arm_ros.sim.record import pose_vector, reset_env
     from arm_ros.sim.truth import contact_flags, dense_progress
@@ -105,7 +109,7 @@ def rollout(policy, seed: int, max_s: float = 25.0, rig: str = "default", replan
     env, dt, ik = reset_env(rig, seed)
     physics = env.physics
     act = ChunkExecutor(policy, replan, ensemble)
-    flags, cube, grip, max_reward, done_run = [], [], [], 0, 0
+    flags, cube, grip, max_reward, done_run, unstable = [], [], [], 0, 0, False
     for step in range(round(max_s / dt) + 1):
         box = physics.named.data.qpos["red_box_joint"].copy()
         flags.append(contact_flags(physics))
@@ -118,12 +122,16 @@ def rollout(policy, seed: int, max_s: float = 25.0, rig: str = "default", replan
         if done_run * dt >= DONE_HOLD_S:
             break
         obs = observation(env.task.get_qpos(physics), np.concatenate([pose_vector(*e) for e in ee]), box, step * dt)
-        ts = env.step(command_action(ik, qpos, act(step, obs)))
+        try:
+            ts = env.step(command_action(ik, qpos, act(step, obs)))
+        except PhysicsError:
+            unstable = True
+            break
         max_reward = max(max_reward, int(ts.reward or 0))
     flags_a, cube_a = np.array(flags), np.array(cube)
     progress = dense_progress(flags_a, cube_a, np.array(grip))
     return RolloutResult(seed, bool(progress[-1] >= 1.0), float(progress[-1]), float(progress.max()),
-                         count_drops(flags_a, cube_a[:, 2]), len(progress), max_reward)
+                         count_drops(flags_a, cube_a[:, 2]), len(progress), max_reward, unstable)
 
 
 @cache

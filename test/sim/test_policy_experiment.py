@@ -94,6 +94,19 @@ def test_replayed_demo_commands_are_scored_as_the_demo(small_run):
     assert not r.success and r.drops == 1
 
 
+def test_a_policy_that_breaks_the_physics_fails_its_episode_instead_of_the_evaluation():
+    """A diverged policy's NaN commands make MuJoCo's state invalid (dm_control raises PhysicsError):
+    that episode ends there as a failure, flagged, and the other rollouts of the evaluation go on."""
+    class Diverged:
+        config = PolicyConfig(horizon=1)
+
+        def __call__(self, obs):
+            return torch.full((1, 1, ACT_DIM), float("nan"))
+
+    r = rollout(Diverged(), 1000, max_s=2.0, replan=1)
+    assert r.unstable and not r.success and r.steps == 1
+
+
 def test_weights_reach_the_loss():
     """The loss is sum(w l) / sum(w) (awbc.weighted_bc_loss): a zero weight removes its sample's
     gradient, and doubling every weight changes nothing."""
