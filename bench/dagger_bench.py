@@ -67,6 +67,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--takeover-s", type=float, default=4.0, help="s the expert drives per takeover (default: 4)")
     p.add_argument("--random-takeovers", type=int, default=None, metavar="N",
                    help="the random trigger's takeovers per round (default: as many as ARM's in that round)")
+    p.add_argument("--random-from-s", type=float, default=0.0, metavar="S", help="the random moments fall at S s "
+                   "or later into a rollout (default: 0, anywhere)")
     p.add_argument("--max-s", type=float, default=20.0, help="held-out rollouts' time limit (default: 20, as the "
                    "AW-BC experiment's)")
     p.add_argument("--live-max-s", type=float, default=30.0, help="live rollouts' time limit (default: 30: a request "
@@ -99,6 +101,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if "arm" not in asked:
         p.error(f"--triggers needs arm (the others follow its takeovers and seconds): got {args.triggers}")
     args.triggers = [t for t in TRIGGERS if t in asked]
+    if not 0 <= args.random_from_s < args.live_max_s:
+        p.error(f"--random-from-s must be in [0, --live-max-s {args.live_max_s:g}), got {args.random_from_s:g}")
     if bad := [m for m in args.monitor if ":=" not in m]:
         p.error(f"--monitor takes NAME:=VALUE, got {bad}")
     return args
@@ -225,11 +229,13 @@ def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: st
     return json.loads((folder / f"{episode}.rollout.json").read_text())
 
 
-def random_moments(rng: np.random.Generator, k: int, rollouts: int, max_s: float) -> list[list[float]]:
-    """k moments uniformly over `rollouts` rollouts of max_s each, as each rollout's sorted list."""
+def random_moments(rng: np.random.Generator, k: int, rollouts: int, max_s: float, from_s: float = 0.0
+                   ) -> list[list[float]]:
+    """k moments uniformly over the [from_s, max_s) of `rollouts` rollouts, as each rollout's sorted list."""
+    span = max_s - from_s
     moments: list[list[float]] = [[] for _ in range(rollouts)]
-    for t in rng.uniform(0, rollouts * max_s, size=k):
-        moments[min(int(t // max_s), rollouts - 1)].append(round(float(t % max_s), 2))
+    for t in rng.uniform(0, rollouts * span, size=k):
+        moments[min(int(t // span), rollouts - 1)].append(round(float(from_s + t % span), 2))
     return [sorted(m) for m in moments]
 
 
@@ -459,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
         live[("arm", r)] = run_round(args, "arm", r, current["arm"], None)
         used = [sum(len(s["takeovers"]) for s in live[("arm", r)]), sum(s["expert_s"] for s in live[("arm", r)])]
         k = used[0] if args.random_takeovers is None else args.random_takeovers
-        moments = random_moments(np.random.default_rng(r), k, args.rollouts, args.live_max_s)
+        moments = random_moments(np.random.default_rng(r), k, args.rollouts, args.live_max_s, args.random_from_s)
         for t in [t for t in ("random", "truth") if t in args.triggers]:
             live[(t, r)] = run_round(args, t, r, current[t], moments if t == "random" else None)
         timings["live"] += time.perf_counter() - t0

@@ -81,3 +81,10 @@ def test_a_subset_of_triggers_needs_arm_and_monitor_parameters_their_form(tmp_pa
         with pytest.raises(SystemExit):
             dagger_bench.parse(["--out", str(tmp_path), *bad])
         assert said in capsys.readouterr().err
+
+
+def test_random_moments_fall_after_from_s_and_reproduce_the_unrestricted_draw():
+    late = dagger_bench.random_moments(np.random.default_rng(2), 7, 8, 30.0, from_s=6.0)
+    assert sum(map(len, late)) == 7 and all(6.0 <= t < 30.0 for m in late for t in m)
+    anywhere = dagger_bench.random_moments(np.random.default_rng(2), 7, 8, 30.0)
+    assert anywhere == dagger_bench.random_moments(np.random.default_rng(2), 7, 8, 30.0, from_s=0.0)
