@@ -203,8 +203,9 @@ class Nodes:
 
     def died(self) -> str:
         """The last line of each node that exited before it was stopped (a bad parameter, say)."""
-        return "; ".join(out.read_text().strip().splitlines()[-1] for proc, out in zip(self.procs, self.outs)
-                         if proc.poll() is not None and out.read_text().strip())
+        lasts = [out.read_text().strip().splitlines()[-1:] for proc, out in zip(self.procs, self.outs)
+                 if proc.poll() is not None]
+        return "; ".join(line for last in lasts for line in last)
 
 
 def live_rollout(folder: Path, episode: str, policy: str, seed: int, trigger: str, budget_s: float,
