@@ -110,7 +110,14 @@ class EpisodeRank:
         return {"bag": str(self.bag), "episode": self.name, "score": round(self.score, 4), "done": self.done,
                 "reason": self.reason, "terms": {k: round(v, 4) for k, v in self.terms.items()},
                 "uncertainty": [None if not np.isfinite(v) else round(float(v), 4) for v in self.intervals.uncertainty],
-                "sure": self.intervals.sure.tolist(), "uncertain_first": self.uncertain_first()}
+                "sure": self.intervals.sure.tolist(), "suggested": self.suggested(),
+                "uncertain_first": self.uncertain_first()}
+
+    def suggested(self) -> list[int | None]:
+        """The MIMO head's label per interval (-1 regress, 0 stagnant, 1 progress; None without a
+        prediction): what `arm label --model` shows and its `a` key accepts where the interval is sure."""
+        probs = self.annotation.probs[1:]
+        return [None if np.isnan(p).any() else int(np.argmax(p)) - 1 for p in probs]
 
 
 def _entropy(p: np.ndarray) -> np.ndarray:

@@ -119,7 +119,11 @@ def test_cli_prints_n_lines_in_order_and_leaves_out_what_a_person_labelled(folde
     assert "falls at 7 s" in lines[0] and "2 of 4 episodes to label" in err
     body = json.loads(report.read_text())
     assert [e["episode"] for e in body["episodes"]][0] == DROP.name and len(body["episodes"]) == 4
-    assert len(body["episodes"][0]["uncertainty"]) == 13
+    drop = body["episodes"][0]
+    assert len(drop["uncertainty"]) == len(drop["suggested"]) == 13
+    truth = load_labels(folder / f"{DROP.name}.truth.json").labels
+    assert drop["suggested"][7] == -1 == truth[7], "the MIMO head's label: the fall it sees"
+    assert all(drop["suggested"][i] == truth[i] for i in range(13) if drop["sure"][i])
 
     bags = tmp_path / "bags"
     shutil.copytree(folder, bags)
