@@ -81,6 +81,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="how much a progressive second counts in the progress curve: one step each (seconds) or "
                          "its motion, so a slow second counts less (docs/training.md) "
                          f"(default: {TrainConfig.step_size})")
+    tr.add_argument("--class-balance", action="store_true",
+                    help="weigh each class of the interval loss by the inverse of its share of the labelled "
+                         "intervals (a person's), so the rare regressions count as much as progress")
     add_cache_args(tr)
     add_optimiser_args(tr)
     tr.add_argument("--stage-baseline", action="store_true",
@@ -170,7 +173,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     from arm_ros.core.presets import load_preset
-    from arm_ros.training.dataset import label_summary, load_episodes
+    from arm_ros.training.dataset import class_weights, label_summary, load_episodes
     from arm_ros.training.resume import check_start
     from arm_ros.training.train import train
 
@@ -193,6 +196,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         train_eps, val_eps = train_eps[:-n_val], train_eps[-n_val:]
     log(f"training on {len(train_eps)} episodes ({sum(len(e.steps) for e in train_eps)} ticks; labels: "
         f"{label_summary(train_eps)}), {len(val_eps)} held out")
+    if args.class_balance:
+        tc.class_weights = class_weights(train_eps)
+        log("interval loss weights (regress, stagnant, progress): " + ", ".join(f"{w:.2f}" for w in tc.class_weights))
     if args.stage_baseline:
         from arm_ros.training.stage_baseline import train_stage
 

@@ -39,6 +39,8 @@ class TrainConfig:
     chunk: int = 12  # ticks encoded together; must be >= window
     regress_fraction: float | None = None  # None: measured on labels with progress, else 0.5
     step_size: str = "seconds"  # how much a progressive second counts: "seconds" (1 each) or "motion"
+    class_weights: tuple[float, float, float] | None = None  # interval-loss weight per class (regress, stagnant,
+    # progress); None: every class 1 (`arm train --class-balance`: training.dataset.class_weights)
     device: str = "cpu"
     seed: int = 0
 

@@ -114,6 +114,19 @@ def label_summary(episodes: list[Episode]) -> str:
     return ", ".join(f"{n} {source}" for source, n in sorted(counts.items()))
 
 
+def class_weights(episodes: list[Episode]) -> tuple[float, float, float]:
+    """Per class (regress, stagnant, progress), the inverse of its share of the labelled intervals of the
+    human/sim labels, N / (3 N_c), so each class weighs as much in the interval loss as the others: a
+    regression, one or two seconds of an episode, then counts as much as the common progress. A class
+    with no labelled interval gets 1 (it has no target to weigh)."""
+    given = [e.interval_target for e in episodes if e.labels.source != "pseudo"]
+    y = np.concatenate(given) if given else np.zeros(0, np.int64)
+    counts = np.bincount(y[y != IGNORE], minlength=3).astype(np.float64)
+    if not counts.sum():
+        raise ArmError("class balancing needs labelled intervals from a person (or the sim); none were found")
+    return tuple(float(counts.sum() / (3 * c)) if c else 1.0 for c in counts)
+
+
 def measured_regress_fraction(episodes: list[Episode]) -> float | None:
     """Mean fraction of the progress lost in a regressive interval, where labels carry progress."""
     lost = []

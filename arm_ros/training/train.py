@@ -162,14 +162,18 @@ def forward_chunks(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainCon
 
 
 def batch_loss(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig) -> tuple[torch.Tensor, dict]:
-    """L_ARM over every window of the batch, each weighted by its episode's weight."""
+    """L_ARM over every window of the batch, each weighted by its episode's weight (and each interval
+    target by its class's weight, with `tc.class_weights`)."""
     interval, completion = forward_chunks(model, batch, tc)
     w, device = model.cfg.window, interval.device
     y_int = unfold(batch["interval"], w - 1).to(device)
     y_comp = unfold(batch["completion"], w).to(device)
     weight = batch["weight"].reshape(-1, 1).to(device)
+    interval_weight = weight.expand_as(y_int)
+    if tc.class_weights is not None:
+        interval_weight = interval_weight * torch.tensor(tc.class_weights, device=device)[y_int.clamp(min=0)]
     loss, parts = arm_loss(interval, y_int, completion, y_comp, weight.expand_as(y_comp), tc.lambda_int,
-                           tc.lambda_succ, tc.focal_gamma, tc.focal_alpha, interval_weight=weight.expand_as(y_int))
+                           tc.lambda_succ, tc.focal_gamma, tc.focal_alpha, interval_weight=interval_weight)
     return loss, {**parts, "interval": interval, "y_int": y_int, "completion": completion, "y_comp": y_comp,
                   "weight": weight}
 

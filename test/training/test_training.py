@@ -243,3 +243,40 @@ def test_same_named_bags_sharing_a_labels_folder_are_refused(bags, tmp_path, cap
     assert rc != 0 and not (tmp_path / "m").exists()
     assert f"{bags / 'human' / NAMES[0]}.labels.json: found for two bags of one name" in err
     assert str(tmp_path / "rig_a" / NAMES[0]) in err and str(tmp_path / "rig_b" / NAMES[0]) in err
+
+
+def test_class_balance_weighs_each_class_by_its_rarity(bags, tmp_path, capsys):
+    """`--class-balance`: N / (3 N_c) per class over a person's labels, pseudo-labels left out; the loss
+    of a batch then weighs each interval target by its class's weight, and the checkpoint records them."""
+    from arm_ros.training.dataset import class_weights
+    from arm_ros.training.train import batch_loss
+
+    e = _episode([True] * 7, tmp_path)  # labels 0 1 1 0 1 1: 2 stagnant, 4 progressive, no regression
+    assert class_weights([e]) == pytest.approx((1.0, 6 / (3 * 2), 6 / (3 * 4)))
+    e.labels.labels = np.array([-1, 1, 1, 0, 1, 1], np.int8)
+    pseudo = _episode([True] * 7, tmp_path)
+    pseudo.labels.source, pseudo.labels.labels = "pseudo", np.full(6, -1, np.int8)
+    assert class_weights([e, pseudo]) == pytest.approx((2.0, 2.0, 0.5))
+
+    torch.manual_seed(0)
+    from arm_ros.model.config import ModelConfig
+    from arm_ros.model.network import ArmModel
+    model = ArmModel(ModelConfig(d_model=32, n_layers=1, n_heads=2, image_size=(32, 24))).eval()
+    batch = chunk_tensors([e], chunks_of([e], 5, 7), 7, 5)
+    with torch.no_grad():
+        _, plain = batch_loss(model, batch, TrainConfig(chunk=7, augment=False))
+        _, weighted = batch_loss(model, batch, TrainConfig(chunk=7, augment=False, class_weights=(2.0, 2.0, 0.5)))
+    y = plain["y_int"].reshape(-1)
+    per = torch.nn.functional.cross_entropy(plain["interval"].reshape(-1, 3), y, reduction="none")
+    w = torch.tensor([2.0, 2.0, 0.5])[y]
+    assert plain["ce"] == pytest.approx(float(per.mean()), rel=1e-5)
+    assert weighted["ce"] == pytest.approx(float((per * w).sum() / w.sum()), rel=1e-5) != plain["ce"]
+    assert weighted["focal"] == plain["focal"], "the completion loss is not weighed by class"
+
+    out_dir = tmp_path / "balanced"
+    assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(out_dir), "--class-balance",
+                 "--cache", str(tmp_path / "cache"), *TINY]) == 0
+    err = capsys.readouterr().err
+    weights = load_config(out_dir)[1]["train"]["class_weights"]
+    assert len(weights) == 3 and weights[0] > 1 > weights[2], "regressions rare, progress common in the samples"
+    assert "interval loss weights (regress, stagnant, progress): " + ", ".join(f"{w:.2f}" for w in weights) in err
