@@ -40,7 +40,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from policy_bench import arm, machine, parse_small, wilson  # noqa: E402  (the AW-BC experiment's helpers)
+from policy_bench import arm, machine, parse_small, save_figure, wilson  # noqa: E402  (the AW-BC experiment's helpers)
 
 from arm_ros.testing.processes import stop  # noqa: E402
 
@@ -408,8 +408,6 @@ def figure(rows: dict, path: Path, subtitle: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from arm_ros.core.atomic import atomic_path
-
     start = next(r for r in rows.values() if r["round"] == 0)
     fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
     for trigger, colour in zip(TRIGGERS, ("#2ca02c", "#999999", "#ff7f0e", "#1f77b4")):
@@ -426,9 +424,7 @@ def figure(rows: dict, path: Path, subtitle: str) -> None:
     ax.legend(fontsize=8)
     ax.set_title(subtitle, fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # -- the run ---------------------------------------------------------------------------------------

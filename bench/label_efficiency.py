@@ -47,9 +47,9 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
-from policy_bench import arm, machine, parse_small  # noqa: E402  (the AW-BC experiment's helpers)
+from policy_bench import arm, machine, parse_small, save_figure  # noqa: E402  (the AW-BC experiment's helpers)
 
-from arm_ros.core.atomic import atomic_path  # noqa: E402
+from arm_ros.core.atomic import write_json  # noqa: E402
 from arm_ros.core.labels import EpisodeLabels, load_labels, write_labels  # noqa: E402
 
 ORDERS = ("queue", "random")
@@ -249,9 +249,7 @@ def figure(rows: list[dict], path: Path, subtitle: str) -> None:
     axes[0].legend(fontsize=7)
     fig.suptitle(subtitle, fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # -- the run ---------------------------------------------------------------------------------------
@@ -309,8 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"total {(time.perf_counter() - t_start) / 60:.1f} min")
     results = {"machine": machine(), "costs": asdict(costs), "rows": rows,
                "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
-    with atomic_path(args.out / "results.json") as tmp:
-        tmp.write_text(json.dumps(results, indent=1, default=lambda o: sorted(o) if isinstance(o, set) else str(o)))
+    write_json(args.out / "results.json", results)
     figure(rows, args.out / "label_efficiency.png", subtitle)
     print(f"wrote {args.out / 'results.json'} and {args.out / 'label_efficiency.png'}")
     return 0

@@ -240,8 +240,6 @@ def figure(rows: dict[str, dict], path: Path, subtitle: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from arm_ros.core.atomic import atomic_path
-
     fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
     x = np.arange(len(rows))
     rates = np.array([100 * r["success"] for r in rows.values()])
@@ -255,6 +253,15 @@ def figure(rows: dict[str, dict], path: Path, subtitle: str) -> None:
     ax.set_ylim(0, 100)
     ax.set_title(subtitle, fontsize=8)
     fig.tight_layout()
+    save_figure(fig, path)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write a matplotlib figure as PNG, atomically, and close it."""
+    import matplotlib.pyplot as plt
+
+    from arm_ros.core.atomic import atomic_path
+
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
