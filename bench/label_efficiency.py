@@ -159,13 +159,15 @@ def label(folder: Path, names: list[str], truth_dir: Path, queue: dict | None, c
 
 
 def pseudo_report(labels_dir: Path, truth_dir: Path, human: set[str]) -> dict:
-    """What the pseudo-labels of the unlabelled episodes hold at `arm train`'s bar: intervals, how many
-    right, and the regressions among them (training episodes' truth: a diagnostic of the loop)."""
-    n = right = regress = regress_right = true_regress = 0
+    """What the pseudo-labels of the unlabelled episodes hold at `arm annotate`'s bar (0.9): episodes,
+    labelled intervals, how many right, and the regressions among them (against the training
+    episodes' truth: a diagnostic of the loop, not a held-out figure)."""
+    episodes = n = right = regress = regress_right = true_regress = 0
     for path in sorted(labels_dir.glob("*.labels.json")):
         lab = load_labels(path)
         if lab.episode in human:
             continue
+        episodes += 1
         truth = load_labels(truth_dir / f"{lab.episode}.truth.json").labels
         known = lab.labels != EpisodeLabels.UNLABELLED
         n += int(known.sum())
@@ -173,7 +175,7 @@ def pseudo_report(labels_dir: Path, truth_dir: Path, human: set[str]) -> dict:
         regress += int((lab.labels == -1).sum())
         regress_right += int(((lab.labels == -1) & (truth == -1)).sum())
         true_regress += int((truth == -1).sum())
-    return {"intervals": n, "right": right, "regress": regress, "regress_right": regress_right,
+    return {"episodes": episodes, "intervals": n, "right": right, "regress": regress, "regress_right": regress_right,
             "true_regress": true_regress}
 
 
