@@ -116,8 +116,8 @@ class EpisodeRank:
     def suggested(self) -> list[int | None]:
         """The MIMO head's label per interval (-1 regress, 0 stagnant, 1 progress; None without a
         prediction): what `arm label --model` shows and its `a` key accepts where the interval is sure."""
-        probs = self.annotation.probs[1:]
-        return [None if np.isnan(p).any() else int(np.argmax(p)) - 1 for p in probs]
+        known = ~np.isnan(self.annotation.probs[1:]).any(1)
+        return [int(v) if k else None for v, k in zip(self.annotation.advantage[1:], known)]
 
 
 def _entropy(p: np.ndarray) -> np.ndarray:
