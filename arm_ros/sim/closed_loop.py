@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from dm_control.rl.control import PhysicsError
 
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import labels_from_progress
@@ -48,7 +49,7 @@ from arm_ros.sim.record import (
 from arm_ros.sim.rollout import DONE_HOLD_S, ChunkExecutor, command_action
 
 SCRIPTED = "scripted:"  # the policy parameter's prefix for a scripted variant
-ENDS = ("cannot", "gave_up")  # takeover outcomes after which nobody can finish the task: the rollout ends
+ENDS = ("cannot", "gave_up", "unstable")  # takeover outcomes after which nobody can finish the task: the rollout ends
 
 
 class Link(Protocol):
@@ -186,17 +187,22 @@ def start(policy: str, seed: int, slowdown: float = 1.0, rig: str = "default", r
 
 
 class _Relayed:
-    """gym-aloha's env, each `step` reported to `before(action)` first (the expert drives through it)."""
+    """gym-aloha's env, each `step` reported to `before(action)` first (the expert drives through it), and
+    a step that drives the physics invalid (dm_control's PhysicsError, raised on) to `failed()`."""
 
-    def __init__(self, env, before) -> None:
-        self._env, self._before = env, before
+    def __init__(self, env, before, failed) -> None:
+        self._env, self._before, self._failed = env, before, failed
 
     def __getattr__(self, name: str):
         return getattr(self._env, name)
 
     def step(self, action: np.ndarray):
         self._before(action)
-        return self._env.step(action)
+        try:
+            return self._env.step(action)
+        except PhysicsError:
+            self._failed()
+            raise
 
 
 @dataclass
@@ -221,6 +227,7 @@ class LoopResult:
     takeovers: list[TakeoverRun] = field(default_factory=list)
     steps: int = 0
     ended: str = ""
+    unstable: bool = False  # a step drove MuJoCo's state invalid: the rollout ended there, scored as it stood
     rows: dict[str, list] = field(default_factory=dict, repr=False)
     dense: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
@@ -245,7 +252,10 @@ class ClosedLoop:
     """One rollout: the policy drives until the link asks for help, the expert drives for `takeover_s`
     (0: to the end), the policy again, ... until the task has been done for rollout.DONE_HOLD_S, the
     expert cannot go on, or `max_s` passed; then, while the watcher's takeover is still open, the arms
-    hold for up to `settle_s` so that it sees the end (a leader takeover ends after the arms stop)."""
+    hold for up to `settle_s` so that it sees the end (a leader takeover ends after the arms stop).
+    A step that drives the physics invalid (a diverged policy's command; dm_control's PhysicsError)
+    ends the rollout at the state before it, `unstable`, scored as it stood: one such rollout is a
+    failure of the policy, not of the evaluation or the node that runs it."""
 
     def __init__(self, episode: SimEpisode, policy, link: Link, max_s: float, takeover_s: float = 0.0,
                  slowdown: float = 1.0, settle_s: float = 3.0, trigger: Trigger | None = None,
@@ -258,7 +268,8 @@ class ClosedLoop:
         self.command: np.ndarray | None = None  # the policy's command for the step about to act
         self.rows: dict[str, list] = {k: [] for k in (*POLICY_FIELDS, "expert")}
         self.expert_steps = 0  # control steps the expert has driven (asked every step: not summed anew)
-        self.env = _Relayed(episode.env, self._before)
+        self.unstable = False
+        self.env = _Relayed(episode.env, self._before, self._failed)
         self.expert_episode = SimEpisode(self.env, episode.dt, episode.ik, episode.truth)  # one truth, one clock
 
     def _before(self, action: np.ndarray) -> None:
@@ -268,6 +279,12 @@ class ClosedLoop:
         self.link.step(self.episode.steps - 1, env, env.physics.data.qpos.copy(), action if self.expert_driving else None)
         self._row(None if self.expert_driving else self.command, action)
         self.last_action, self.sampled = action, False
+
+    def _failed(self) -> None:
+        """The step just reported drove the physics invalid: it never happened for the rows, which end at
+        the state it started from (sampled, so the truth ends there too)."""
+        self.rows["command"].pop(), self.rows["action"].pop()
+        self.unstable, self.sampled = True, True
 
     def _row(self, command: np.ndarray | None, action: np.ndarray | None) -> None:
         for key, v in policy_state(self.episode).items():
@@ -303,14 +320,19 @@ class ClosedLoop:
                 ended = "the policy did the task"
                 break
             self.command, action = self.policy.act(self.episode, self.episode.steps - 1)
-            self.env.step(action)
-        self._settle()
-        self._observe()
-        self._row(None, None)  # the state the last action left, as the recorder's sidecar ends
+            try:
+                self.env.step(action)
+            except PhysicsError as exc:
+                ended = f"the policy's action drove the physics invalid at {t_s:.2f} s ({exc})"
+                break
+        if not self.unstable:  # else the rows and the truth already end at the last valid state
+            self._settle()
+            self._observe()
+            self._row(None, None)  # the state the last action left, as the recorder's sidecar ends
         progress = self.episode.progress()
         ticks = progress[:: round(1 / dt)]
         return LoopResult(bool(progress[-1] >= 1.0), [round(float(p), 4) for p in ticks], takeovers,
-                          self.episode.steps, ended, self.rows, progress)
+                          self.episode.steps, ended, self.unstable, self.rows, progress)
 
     def budget_left(self) -> float:
         """Expert seconds this rollout may still use."""

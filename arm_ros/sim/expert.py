@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from dm_control.rl.control import PhysicsError
 from scipy.spatial.transform import Rotation
 
 from arm_ros.sim import transfer
@@ -322,7 +323,7 @@ def scripted_episode(seed: int, variant: str, cut_s: float, slowdown: float = 1.
 
 @dataclass
 class Takeover:
-    """What a takeover did: `outcome` (success, cannot, timeout, gave_up) and why, the stage of each plan
+    """What a takeover did: `outcome` (success, cannot, timeout, gave_up, unstable) and why, the stage of each plan
     made, per control step the 20-D command (record.command_vector) and the 14-D joint action it became
     (gym-aloha's: per arm 6 joints and the normalised gripper: the leader arms' positions), and the
     sim's dense progress at each step's start and after the last (one more than the actions)."""
@@ -349,7 +350,9 @@ class Takeover:
 def take_over(episode: SimEpisode, max_s: float | None = None, slowdown: float = 1.0, max_plans: int = 5
               ) -> Takeover:
     """Let the expert drive `episode` from its current state, physics only, until the task has been done
-    for rollout.DONE_HOLD_S, it cannot go on, `max_plans` plans were spent, or `max_s` seconds passed."""
+    for rollout.DONE_HOLD_S, it cannot go on, `max_plans` plans were spent, or `max_s` seconds passed.
+    A step that drives MuJoCo's state invalid (dm_control's PhysicsError) ends it as `unstable`,
+    without that step: nothing can act on the state it left."""
     expert, env, dt = Expert(episode.ik, slowdown), episode.env, episode.dt
     limit = None if max_s is None else round(max_s / dt)
     first = episode.steps
@@ -381,7 +384,12 @@ def take_over(episode: SimEpisode, max_s: float | None = None, slowdown: float =
         actions.append(timeline_action(plan.timelines, plan.commands, episode.ik, env.physics.data.qpos.copy(),
                                expert_state(env.physics), (i - plan_step) * dt))
         commands.append(command_vector(plan.commands))
-        env.step(actions[-1])
+        try:
+            env.step(actions[-1])
+        except PhysicsError as exc:
+            actions.pop(), commands.pop()
+            outcome, reason = "unstable", f"the physics went invalid ({exc})"
+            break
     progress = episode.progress()[first:]
     return Takeover(outcome, reason, stages, np.array(commands).reshape(-1, 20), np.array(actions).reshape(-1, 14),
                     progress, dt)

@@ -21,6 +21,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from dm_control.rl.control import PhysicsError
 
 DONE_HOLD_S = 1.0  # complete this long (raw contacts) ends a rollout early
 LIFT_M = 0.02  # the cube counts as in the air this far above its resting height
@@ -100,8 +101,6 @@ def rollout(policy, seed: int, max_s: float = 25.0, rig: str = "default", replan
             ensemble: bool = False) -> RolloutResult:
     """One closed-loop episode from evaluation seed `seed`'s cube pose, scored by the sim's truth. A policy
     that drives the physics invalid ends its episode there, scored as it stood (a failure, unless done)."""
-    from dm_control.rl.control import PhysicsError
-
     from arm_ros.sim.policy import observation
     from arm_ros.sim.record import pose_vector, reset_env
     from arm_ros.sim.truth import contact_flags, dense_progress

@@ -100,3 +100,56 @@ def test_the_truth_trigger_answers_half_a_second_after_the_second_that_fell():
     result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=12.0, takeover_s=1.0,
                         trigger=TruthFalls(reaction_s=0.5)).run()
     assert result.takeovers[0].start_s == pytest.approx(fell + 1.5), (fell, result.takeovers)
+
+
+class Diverged:
+    """A policy whose commands went NaN after `good_s` seconds of the scripted drop (its weights diverged)."""
+
+    def __init__(self, policy, good_s: float) -> None:
+        self.policy, self.good_s = policy, good_s
+
+    def act(self, episode, step: int) -> tuple[np.ndarray, np.ndarray]:
+        command, action = self.policy.act(episode, step)
+        return command, action if step * episode.dt < self.good_s else np.full_like(action, np.nan)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+
+def test_a_policy_that_breaks_the_physics_ends_its_rollout_as_it_stood_and_the_rows_stay_a_demo(tmp_path):
+    """MuJoCo's state gone invalid (dm_control raises PhysicsError) ends the rollout at the state before
+    the bad step, flagged: the node running it does not crash, and its sidecar is still a demo."""
+    from arm_ros.sim.policy import load_demos
+
+    episode, policy = start("scripted:drop", 3)
+    link = AskAt(episode.dt, [])
+    result = ClosedLoop(episode, Diverged(policy, 1.0), link, max_s=5.0).run()
+    assert result.unstable and not result.success and "drove the physics invalid at 1.00 s" in result.ended
+    assert result.steps == 51 and len(link.steps) == 51, "50 good steps were taken; the 51st was tried, then undone"
+    (demo,) = load_demos(result.write_policy_data(tmp_path / "rollout.policy.npz", 3, episode.dt).parent)
+    assert len(demo) == result.steps and np.isfinite(demo.action).all() and np.isfinite(demo.obs).all()
+    assert result.as_dict()["unstable"] is True
+
+
+class ThrowThenAsk:
+    """A trigger that, at `at_s`, throws the cube at an absurd speed and asks for help: the expert's first
+    step then drives the physics invalid (real MuJoCo, no stand-in)."""
+
+    def __init__(self, at_s: float) -> None:
+        self.at_s, self.fired = at_s, False
+
+    def wants(self, loop, t_s: float) -> bool:
+        if self.fired or t_s < self.at_s:
+            return False
+        loop.episode.env.physics.named.data.qvel["red_box_joint"][:3] = 1e30
+        self.fired = True
+        return True
+
+
+def test_a_takeover_that_breaks_the_physics_ends_the_rollout_unstable():
+    episode, policy = start("scripted:drop", 3)
+    result = ClosedLoop(episode, policy, AskAt(episode.dt, []), max_s=5.0, takeover_s=2.0, trigger=ThrowThenAsk(1.0)).run()
+    (run,) = result.takeovers
+    assert run.outcome == "unstable" and "invalid" in run.reason and run.start_s == run.end_s == 1.0
+    assert result.unstable and not result.success and result.ended.startswith("the expert's takeover ended: unstable")
+    assert result.expert_s == 0 and len(result.rows["action"]) == result.steps - 1
