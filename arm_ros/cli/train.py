@@ -81,6 +81,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="how much a progressive second counts in the progress curve: one step each (seconds) or "
                          "its motion, so a slow second counts less (docs/training.md) "
                          f"(default: {TrainConfig.step_size})")
+    tr.add_argument("--progress-input", action="store_true",
+                    help="the network also sees how far the task had got before each window (the progress its "
+                         "own intervals accumulate; from the labels in training), so the end of a long task and "
+                         "the end of its first stage, alike in 5 s, can differ")
     tr.add_argument("--class-balance", action="store_true",
                     help="weigh each class of the interval loss by the inverse of its share of the labelled "
                          "intervals (a person's), so the rare regressions count as much as progress")
@@ -147,7 +151,7 @@ def model_config(args: argparse.Namespace, preset, recipe: dict):
     size = tuple(args.image_size or ((96, 72) if args.encoder == "cnn" else (224, 224)))
     return ModelConfig(encoder=args.encoder, clip_path=args.clip_path, image_size=size, window=args.window,
                        rate_hz=args.rate_hz, d_model=recipe["d_model"], n_layers=recipe["n_layers"],
-                       n_heads=recipe["n_heads"], anchor_hold=args.anchor_hold,
+                       n_heads=recipe["n_heads"], anchor_hold=args.anchor_hold, progress_input=args.progress_input,
                        state_order=tuple(f"{s.topic}:{n}" for s in preset.state for n in (s.names or s.indices)))
 
 

@@ -135,6 +135,20 @@ def accumulate(probs: np.ndarray, regress_fraction: float, mode: str = "expected
     return np.asarray(raw)
 
 
+def progress_before(probs: np.ndarray, ref_steps: float, regress_fraction: float,
+                    sizes: np.ndarray | None = None, start: float = 0.0) -> np.ndarray:
+    """The progress input of a model that takes one (ModelConfig.progress_input), at each of the N+1 ticks
+    around N interval probabilities (NaN: stagnant): their expected increments accumulated from `start`
+    (a DAgger fragment's progress_before; 0 for a whole episode) over the reference step count, in
+    [0, 1], never anchored, so it needs nothing the window has not seen yet and a window's input is
+    the value at its first tick. The same whatever the scorer's progress mode: it is what the network
+    was trained with (on labels, which are one-hot)."""
+    probs = np.asarray(probs, dtype=np.float64).reshape(-1, 3)
+    clean = np.where(np.isnan(probs).any(1, keepdims=True), STAGNANT, probs)
+    raw = accumulate(clean, regress_fraction, "expected", start * ref_steps, sizes)
+    return np.clip(raw / ref_steps, 0.0, 1.0)
+
+
 def anchor_tick(completion: np.ndarray, threshold: float = 0.5, hold: int = HOLD_TICKS) -> int | None:
     """The first tick of the first run of >= `hold` ticks with completion >= threshold (a run
     reaching the last tick counts whatever its length; a run starting at tick 0 never does)."""

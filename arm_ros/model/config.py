@@ -45,6 +45,10 @@ class ModelConfig:
     ref_progress_steps: float = 10.0  # mean number of progressive steps in successful episodes
     regress_fraction: float = 0.5  # mean fraction of the progress lost in one regressive step
     anchor_hold: int = 2  # consecutive confident ticks that anchor progress at 1 (core.progress)
+    # the network also sees how far the task had got before each window (core.progress.progress_before),
+    # so that two moments that look alike in 5 s (the end of a long task and the end of its first stage)
+    # can differ; False in checkpoints from before it, and by default
+    progress_input: bool = False
     # the two above per task, in `tasks` order (a task three times as long needs its own step count);
     # empty in checkpoints from before tasks were learned: the pooled pair then applies to every task
     task_ref_progress_steps: tuple[float, ...] = ()

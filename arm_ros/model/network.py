@@ -15,7 +15,8 @@ def mlp(d_in: int, d_out: int, d_hidden: int | None = None) -> nn.Sequential:
 
 
 class Aggregator(nn.Module):
-    """x_i = MLP(v_i) + MLP(s_i) + MLP(g) (eq. 1); {h} = Transformer({x}) with a causal mask (eq. 2)."""
+    """x_i = MLP(v_i) + MLP(s_i) + MLP(g) (eq. 1); {h} = Transformer({x}) with a causal mask (eq. 2).
+    With `progress_input`, + MLP(p) for every frame, p the progress before the window's first frame."""
 
     def __init__(self, cfg: ModelConfig, vis_dim: int, task_dim: int, n_interval: int = 3) -> None:
         super().__init__()
@@ -23,6 +24,7 @@ class Aggregator(nn.Module):
         self.vis_proj = mlp(vis_dim, d)
         self.state_proj = mlp(cfg.state_dim, d)
         self.task_proj = mlp(task_dim, d)
+        self.progress_proj = mlp(1, d) if cfg.progress_input else None
         self.pos = nn.Parameter(torch.zeros(cfg.window, d))
         layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, activation="gelu",
                                            batch_first=True, norm_first=True)
@@ -31,17 +33,23 @@ class Aggregator(nn.Module):
         self.interval_head = mlp(2 * d, n_interval, d)  # on (h_i, h_i+1)
         self.completion_head = mlp(d, 1, d)
 
-    def hidden(self, vis: torch.Tensor, state: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        """(B, T, Dv), (B, T, S), (B, Dg) -> (B, T, d); output t sees frames <= t only."""
+    def hidden(self, vis: torch.Tensor, state: torch.Tensor, task: torch.Tensor,
+               progress: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, Dv), (B, T, S), (B, Dg) and, with `progress_input`, the (B,) progress before each window
+        -> (B, T, d); output t sees frames <= t only."""
         t = vis.shape[1]
         x = self.vis_proj(vis) + self.state_proj(state) + self.task_proj(task)[:, None] + self.pos[:t]
+        if self.progress_proj is not None:
+            if progress is None:
+                raise ValueError("this model takes the progress before each window (progress_input)")
+            x = x + self.progress_proj(progress.to(x.dtype)[:, None, None])
         mask = nn.Transformer.generate_square_subsequent_mask(t, device=x.device, dtype=x.dtype)
         return self.norm(self.transformer(x, mask=mask, is_causal=True))
 
-    def forward(self, vis: torch.Tensor, state: torch.Tensor, task: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, vis: torch.Tensor, state: torch.Tensor, task: torch.Tensor,
+                progress: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Interval logits (B, T-1, 3) for (frame i, frame i+1) and completion logits (B, T)."""
-        h = self.hidden(vis, state, task)
+        h = self.hidden(vis, state, task, progress)
         interval = self.interval_head(torch.cat([h[:, :-1], h[:, 1:]], dim=-1))
         return interval, self.completion_head(h).squeeze(-1)
 
@@ -61,11 +69,12 @@ class ArmModel(nn.Module):
         """uint8 (N, cameras, H, W, 3) -> (N, feature_dim)."""
         return self.encoder.encode(images)
 
-    def forward(self, feats: torch.Tensor, state: torch.Tensor, task_index: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step features (B, T, Dv), raw states (B, T, 14), task indices (B,) -> (interval, completion) logits."""
+    def forward(self, feats: torch.Tensor, state: torch.Tensor, task_index: torch.Tensor,
+                progress: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step features (B, T, Dv), raw states (B, T, 14), task indices (B,) and, with `progress_input`,
+        the (B,) progress before each window -> (interval, completion) logits."""
         state = (state - self.state_mean) / self.state_std
-        return self.aggregator(feats, state, self.encoder.encode_task(task_index))
+        return self.aggregator(feats, state, self.encoder.encode_task(task_index), progress)
 
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:
         """What a checkpoint stores: everything but a frozen encoder (CLIP comes from clip_path)."""

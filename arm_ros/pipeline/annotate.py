@@ -121,7 +121,7 @@ def mimo_predictions(engine: Engine, batch: Sequence[tuple[np.ndarray, EpisodeSt
     task): the network sees the task's index, the reconstruction uses the task's statistics."""
     out = []
     infos = [engine.task_of(t) for t in (tasks or [None] * len(batch))]
-    raw = engine.mimo([(f, s.state, s.valid) for f, s in batch], [i.index for i in infos])
+    raw = engine.mimo([(f, s.state, s.valid) for f, s in batch], [i.index for i in infos], starts)
     for (_, steps), (interval, comp), start, info in zip(batch, raw, starts or [0.0] * len(batch), infos):
         n = len(steps)
         probs = np.full((n, 3), np.nan, np.float32)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from arm_ros.core.errors import ArmError
-from arm_ros.core.progress import StepSizes
+from arm_ros.core.progress import StepSizes, progress_before
 from arm_ros.model.checkpoint import ARM_KIND, load_checkpoint, model_id
 from arm_ros.model.network import ArmModel
 from arm_ros.pipeline.backends import AMP, Calibration, model_device, select_encoder
@@ -110,45 +110,81 @@ class Engine:
                           self.cfg.step_sizes(None))
 
     @torch.no_grad()
-    def forward(self, feats: np.ndarray, states: np.ndarray, tasks: int | Sequence[int] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """(B, T, D), (B, T, 14) and the task index of each window (one for all; None: the default
-        task's) -> interval probabilities (B, T-1, 3), completion probabilities (B, T)."""
+    def forward(self, feats: np.ndarray, states: np.ndarray, tasks: int | Sequence[int] | None = None,
+                progress: float | Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(B, T, D), (B, T, 14), the task index of each window (one for all; None: the default task's)
+        and, for a model with `progress_input`, the progress before each window (core.progress.
+        progress_before at its first tick) -> interval probabilities (B, T-1, 3), completion
+        probabilities (B, T)."""
         f = torch.from_numpy(np.ascontiguousarray(feats, dtype=np.float32)).to(self.device)
         s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)).to(self.device)
         index = self.task_of().index if tasks is None else tasks
         task = torch.as_tensor(np.broadcast_to(np.asarray(index, np.int64), (len(f),)).copy(), device=self.device)
+        before = None
+        if self.cfg.progress_input:
+            if progress is None:
+                raise ArmError(f"{self.model_path or 'model'}: the model takes the progress before each window")
+            before = torch.as_tensor(np.broadcast_to(np.asarray(progress, np.float32), (len(f),)).copy(),
+                                     device=self.device)
         with torch.autocast(self.device.type, dtype=self.amp or torch.bfloat16, enabled=self.amp is not None):
-            interval, completion = self.model(f, s, task)
+            interval, completion = self.model(f, s, task, before)
         return (torch.softmax(interval.float(), -1).cpu().numpy(), torch.sigmoid(completion.float()).cpu().numpy())
 
+    def task_at(self, index: int) -> EngineTask:
+        """The task scored so far (`task_of`) whose index is `index`."""
+        found = [t for t in self._tasks.values() if t.index == index]
+        if not found:
+            raise ArmError(f"{self.model_path or 'model'}: no task of index {index} has been named")
+        return found[0]
+
     def mimo(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
-             tasks: Sequence[int] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+             tasks: Sequence[int] | None = None, starts: Sequence[float] | None = None
+             ) -> list[tuple[np.ndarray, np.ndarray]]:
         """Offline MIMO over many episodes at once, each scored as its own task.
 
         Each episode is (features (N, D), states (N, 14), valid (N,)), `tasks` the task index of each
-        (None: the default task for all); returns per episode interval probabilities (N-1, 3) and
-        completion (N,), NaN where a tick or interval touches an invalid tick.
+        (None: the default task for all), `starts` the progress each starts from (a fragment's; None:
+        0), which only a model with `progress_input` sees; returns per episode interval probabilities
+        (N-1, 3) and completion (N,), NaN where a tick or interval touches an invalid tick.
         """
-        w = self.cfg.window
         tasks = [self.task_of().index] * len(episodes) if tasks is None else list(tasks)
-        windows, owners = [], []  # owners: (episode, first tick, real length)
-        for e, (feats, states, valid) in enumerate(episodes):
-            for s, n in mimo_windows(valid, w):
-                idx = np.r_[np.arange(s, s + n), np.full(w - n, s + n - 1)]  # pad: repeat the last frame
-                windows.append((feats[idx], states[idx], tasks[e]))
-                owners.append((e, s, n))
+        runs = [mimo_windows(valid, self.cfg.window) for _, _, valid in episodes]
         results = [(np.full((len(v) - 1, 3), np.nan, np.float32), np.full(len(v), np.nan, np.float32))
                    for _, _, v in episodes]
-        for k in range(0, len(windows), 256):
-            chunk = windows[k:k + 256]
-            probs, comp = self.forward(np.stack([c[0] for c in chunk]), np.stack([c[1] for c in chunk]),
-                                       [c[2] for c in chunk])
-            for (e, s, n), p, c in zip(owners[k:k + 256], probs, comp):
+        if not self.cfg.progress_input:
+            self._mimo_pass(episodes, tasks, [(e, s, n) for e, ws in enumerate(runs) for s, n in ws], results)
+            return results
+        # a window's progress input is accumulated from the windows before it: one pass per window position
+        sizes = [self.task_at(t).steps.of(states, valid) for t, (_, states, valid) in zip(tasks, episodes)]
+        for r in range(max(map(len, runs), default=0)):
+            owners = [(e, *ws[r]) for e, ws in enumerate(runs) if r < len(ws)]
+            before = [self._progress_at(results[e][0], s, self.task_at(tasks[e]), sizes[e], starts[e] if starts else 0.0)
+                      for e, s, _ in owners]
+            self._mimo_pass(episodes, tasks, owners, results, before)
+        return results
+
+    @staticmethod
+    def _progress_at(probs: np.ndarray, tick: int, task: EngineTask, sizes: np.ndarray | None, start: float) -> float:
+        """core.progress.progress_before at `tick`, over the intervals predicted before it."""
+        return float(progress_before(probs[:tick], task.ref_steps, task.regress_fraction,
+                                     None if sizes is None else sizes[:tick], start)[-1])
+
+    def _mimo_pass(self, episodes: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], tasks: Sequence[int],
+                   owners: list[tuple[int, int, int]], results: list[tuple[np.ndarray, np.ndarray]],
+                   before: list[float] | None = None) -> None:
+        """Run the windows `owners` ((episode, first tick, real length) each; `before` their progress
+        inputs) in batches of 256 and write their outputs into `results`."""
+        w = self.cfg.window
+        for k in range(0, len(owners), 256):
+            chunk = owners[k:k + 256]
+            idx = [np.r_[np.arange(s, s + n), np.full(w - n, s + n - 1)] for _, s, n in chunk]  # pad: repeat the last
+            probs, comp = self.forward(np.stack([episodes[e][0][i] for (e, _, _), i in zip(chunk, idx)]),
+                                       np.stack([episodes[e][1][i] for (e, _, _), i in zip(chunk, idx)]),
+                                       [tasks[e] for e, _, _ in chunk], None if before is None else before[k:k + 256])
+            for (e, s, n), p, c in zip(chunk, probs, comp):
                 results[e][0][s:s + n - 1] = p[:n - 1]
                 first = 0 if np.isnan(results[e][1][s]) else 1  # a shared first frame keeps the longer context
                 results[e][1][s + first:s + n] = c[first:n]
-        return results
 
 
 def load_engine(model_path: str | Path, *, device: str = "cpu", threads: int | None = None, precision: str = "fp32",

@@ -46,6 +46,7 @@ import numpy as np
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, labels_task, load_labels
 from arm_ros.core.presets import Preset
+from arm_ros.core.progress import progress_before
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.core.time import NS
@@ -156,10 +157,13 @@ class WindowViews:
         self.lowest[span] = np.minimum(self.lowest[span], p)
 
 
-def window_views(engine: Engine, episode: EncodedEpisode) -> WindowViews:
-    """Every causal window of the episode through the model, batched (windows of one length share a pass)."""
+def window_views(engine: Engine, episode: EncodedEpisode, mimo: EpisodeAnnotation) -> WindowViews:
+    """Every causal window of the episode through the model, batched (windows of one length share a pass);
+    a model with `progress_input` sees the progress before each window accumulated from `mimo`'s intervals."""
     steps = episode.steps
-    task = engine.task_of(episode.task).index
+    info = engine.task_of(episode.task)
+    task = info.index
+    before = progress_before(mimo.probs[1:], info.ref_steps, info.regress_fraction, info.steps.of(steps.state, steps.valid))
     views = WindowViews.empty(len(steps) - 1)
     by_length: dict[int, list[int]] = {}
     for s, length in _windows(steps.valid, engine.cfg.window):
@@ -169,7 +173,7 @@ def window_views(engine: Engine, episode: EncodedEpisode) -> WindowViews:
         for k in range(0, len(starts), BATCH):
             chunk = starts[k:k + BATCH]
             idx = np.array(chunk)[:, None] + np.arange(length)
-            probs, _ = engine.forward(episode.features[idx], steps.state[idx], task)
+            probs, _ = engine.forward(episode.features[idx], steps.state[idx], task, before[chunk])
             for s, p in zip(chunk, probs.astype(np.float64)):
                 views.add(slice(s, s + length - 1), p)
                 views.causal[s + length - 2] = p[-1]
@@ -180,7 +184,7 @@ def interval_signals(engine: Engine, episode: EncodedEpisode, mimo: EpisodeAnnot
                      sure: float = SURE) -> IntervalSignals:
     """The per-interval signals of the module docstring, from the MIMO annotation and the causal windows."""
     p = mimo.probs[1:].astype(np.float64)
-    views = window_views(engine, episode)
+    views = window_views(engine, episode, mimo)
     known = ~np.isnan(p).any(1) & ~np.isnan(views.causal).any(1)
     for i in np.flatnonzero(known):  # MIMO's own window is one more view
         views.add(slice(i, i + 1), p[i][None])

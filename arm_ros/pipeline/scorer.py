@@ -10,11 +10,11 @@ the engine and one `ScorerSettings`, so "offline causal equals live" holds by co
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from arm_ros.core.progress import RunningProgress, ScorerSettings
+from arm_ros.core.progress import RunningProgress, ScorerSettings, class_weights, step
 from arm_ros.pipeline.engine import Engine
 
 
@@ -35,6 +35,7 @@ class _Step:
     state: np.ndarray
     stamp_ns: int
     tick: int
+    before: float  # core.progress.progress_before at this tick, the input of a window that starts here
 
 
 class CausalScorer:
@@ -48,6 +49,7 @@ class CausalScorer:
         self.steps: deque[_Step] = deque(maxlen=cfg.window)
         self.running = RunningProgress(self.task.ref_steps, self.task.regress_fraction, settings.progress_mode,
                                        settings.completion_threshold, cfg.anchor_hold)
+        self.accumulated = 0.0  # unanchored steps (core.progress.progress_before)
 
     def reset(self, start: float = 0.0) -> None:
         """A new episode: an empty window and the progress at `start` (a DAgger fragment starts where
@@ -55,6 +57,10 @@ class CausalScorer:
         self.steps.clear()
         self.running.reset()
         self.running.value = start
+        self.accumulated = start * self.task.ref_steps
+
+    def _before(self) -> float:
+        return float(np.clip(self.accumulated / self.task.ref_steps, 0.0, 1.0))
 
     @property
     def progress(self) -> float:
@@ -65,12 +71,15 @@ class CausalScorer:
         """Add the step of tick index `tick` (its feature, 14-D state and newest input stamp) and score it."""
         if self.steps and tick != self.steps[-1].tick + 1:
             self.steps.clear()  # a gap: no interval spans it
-        self.steps.append(_Step(feature, state, stamp_ns, tick))
+        self.steps.append(_Step(feature, state, stamp_ns, tick, self._before()))
         feats = np.stack([s.feature for s in self.steps])[None]
         states = np.stack([s.state for s in self.steps])[None]
-        probs, comp = self.engine.forward(feats, states, self.task.index)
+        probs, comp = self.engine.forward(feats, states, self.task.index, self.steps[0].before)
         newest = probs[0, -1] if len(self.steps) > 1 else None
         completion = float(comp[0, -1])
         size = self.task.steps.between(self.steps[-2].state if len(self.steps) > 1 else None, state)
         progress = self.running.update(newest, completion, size)
+        if newest is not None:
+            self.accumulated = step(self.accumulated, class_weights(newest[None])[0], self.task.regress_fraction, size)
+            self.steps[-1] = replace(self.steps[-1], before=self._before())
         return Score(newest, completion, progress, self.steps[0].tick, tuple(s.stamp_ns for s in self.steps))

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import StepSizes, accumulate, step_sizes
+from arm_ros.core.progress import StepSizes, accumulate, progress_before, step_sizes
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.io.discover import bag_task, find_bags
@@ -50,6 +50,7 @@ class Episode:
     features: np.ndarray | None = None  # (N, D) step features of a frozen encoder, computed once
     task: str = ModelConfig.tasks[0]  # the instruction the episode shows (core.tasks)
     task_index: int = 0  # its index in the model's tasks (`index_tasks`)
+    progress_in: np.ndarray | None = None  # (N,) a progress-input model's input per tick (`label_progress_before`)
 
     @property
     def interval_target(self) -> np.ndarray:
@@ -106,6 +107,15 @@ def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple
     if not episodes:
         raise ArmError(f"no labelled bags in {' '.join(map(str, paths))}")
     return episodes
+
+
+def label_progress_before(e: Episode, cfg: ModelConfig) -> np.ndarray:
+    """The progress input (core.progress.progress_before) the episode's labels stand for, per tick, with its
+    task's statistics in `cfg`: what a progress-input model trains on (unlabelled intervals stagnant)."""
+    labels = e.labels.labels
+    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
+    ref, rho = cfg.task_statistics(e.task_index)
+    return progress_before(probs, ref, rho, cfg.step_sizes(e.task_index).of(e.steps.state, e.steps.valid))
 
 
 def label_summary(episodes: list[Episode]) -> str:

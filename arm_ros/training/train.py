@@ -38,7 +38,7 @@ from arm_ros.pipeline.cache import clean_cache, encode_cached
 from arm_ros.pipeline.engine import load_engine
 from arm_ros.training import resume as resume_state
 from arm_ros.training.config import TrainConfig
-from arm_ros.training.dataset import Episode, dataset_statistics, index_tasks
+from arm_ros.training.dataset import Episode, dataset_statistics, index_tasks, label_progress_before
 
 @dataclass(frozen=True)
 class Chunk:
@@ -83,7 +83,8 @@ def chunk_tensors(episodes: list[Episode], chunks: list[Chunk], chunk: int, wind
                   per_tick: list[dict[str, np.ndarray]] | None = None) -> dict[str, torch.Tensor]:
     """Stacked chunk inputs and targets: `steps` (images or frozen features), `state`, `task` (the
     episode's task index, one per chunk), `interval`, `completion`, `weight` (per window: the
-    episode's weight, 0 for windows in the padding) and any extra per-tick targets of `per_tick`."""
+    episode's weight, 0 for windows in the padding), `progress` (the progress input per tick, for a
+    progress-input model) and any extra per-tick targets of `per_tick`."""
     cols: dict[str, list[np.ndarray]] = {}
     for c in chunks:
         e = episodes[c.episode]
@@ -95,6 +96,8 @@ def chunk_tensors(episodes: list[Episode], chunks: list[Chunk], chunk: int, wind
                "completion": e.labels.completion[idx],
                "weight": np.where(np.arange(chunk - window + 1) + window <= c.length, e.weight, 0.0)
                .astype(np.float32)}
+        if e.progress_in is not None:
+            row["progress"] = e.progress_in[idx].astype(np.float32)
         for key, values in (per_tick[c.episode] if per_tick else {}).items():
             row[key] = values[idx]
         for key, value in row.items():
@@ -128,11 +131,20 @@ def augment_features(feats: torch.Tensor, n_cameras: int, tc: TrainConfig, gen: 
     return noisy * keep.repeat_interleave(feats.shape[-1] // n_cameras, dim=-1)
 
 
+def augment_progress(progress: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """The progress input of each (C, L) chunk scaled by a gain in [0.8, 1.25] and jittered (std 0.03): at
+    inference it is accumulated from the model's own intervals, which run ahead or behind the labels."""
+    gain = torch.exp((torch.rand(progress.shape[0], 1, generator=gen) - 0.5) * 2 * math.log(1.25))
+    return (progress * gain + 0.03 * torch.randn(progress.shape, generator=gen)).clamp(0, 1)
+
+
 def augmented(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig, gen: torch.Generator) -> dict:
-    """The batch with the augmentation that fits its inputs (images or frozen features)."""
+    """The batch with the augmentation that fits its inputs (images or frozen features, the progress input)."""
     if not tc.augment:
         return batch
     steps = batch["steps"]
+    if "progress" in batch:
+        batch = {**batch, "progress": augment_progress(batch["progress"], gen)}
     if steps.dtype == torch.uint8:
         return {**batch, "steps": augment(steps, gen)}
     return {**batch, "steps": augment_features(steps, len(model.cfg.cameras), tc, gen)}
@@ -141,7 +153,8 @@ def augmented(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig, 
 def window_inputs(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Step features, states and task indices of every window in the batch, (W, window, D),
-    (W, window, 14) and (W,); uint8 steps (images) are encoded here, once per chunk step."""
+    (W, window, 14) and (W,); uint8 steps (images) are encoded here, once per chunk step. (The progress
+    input of each window is `window_progress`.)"""
     device = next(model.aggregator.parameters()).device
     steps = batch["steps"].to(device)
     c, length = steps.shape[:2]
@@ -152,12 +165,21 @@ def window_inputs(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConf
     return unfold(steps.float(), model.cfg.window), unfold(batch["state"].to(device), model.cfg.window), task
 
 
+def window_progress(model: ArmModel, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+    """(W,) the progress input of every window in the batch, its value at the window's first tick (None
+    for a model without one)."""
+    if not model.cfg.progress_input:
+        return None
+    return unfold(batch["progress"], model.cfg.window)[:, 0].to(next(model.aggregator.parameters()).device)
+
+
 def forward_chunks(model: ArmModel, batch: dict[str, torch.Tensor], tc: TrainConfig
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Interval and completion logits of every window in the batch, each conditioned on its episode's task."""
+    """Interval and completion logits of every window in the batch, each conditioned on its episode's task
+    (and, for a progress-input model, on the progress before it)."""
     feats, state, task = window_inputs(model, batch, tc)
     with torch.autocast(feats.device.type, dtype=torch.bfloat16, enabled=tc.bf16):
-        interval, completion = model(feats, state, task)
+        interval, completion = model(feats, state, task, window_progress(model, batch))
     return interval.float(), completion.float()
 
 
@@ -268,6 +290,8 @@ def prepare(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, 
     torch.manual_seed(tc.seed)
     model = ArmModel(replace(cfg, **dataset_statistics(train_eps, tc.regress_fraction, tc.step_size)))
     index_tasks(train_eps + val_eps, model.cfg.tasks)
+    for e in train_eps + val_eps:
+        e.progress_in = label_progress_before(e, model.cfg) if cfg.progress_input else None
     if not model.encoder.trainable:
         model = frozen_features(model, train_eps + val_eps, tc, cache_dir)
     return model.to(tc.device).train()

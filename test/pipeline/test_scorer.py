@@ -21,14 +21,25 @@ BAG = Path(__file__).resolve().parents[2] / "bags" / "episode_0900_regrasp"
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    return save_checkpoint(small_model(), tmp_path_factory.mktemp("scorer") / "small")
+def checkpoints(tmp_path_factory) -> dict[bool, Path]:
+    """A small checkpoint without and with the progress input (ModelConfig.progress_input)."""
+    folder = tmp_path_factory.mktemp("scorer")
+    return {p: save_checkpoint(small_model(progress_input=p), folder / f"small_{p}") for p in (False, True)}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(checkpoints) -> Path:
+    return checkpoints[False]
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("settings", [ScorerSettings(), ScorerSettings("argmax", 0.3)])
-def test_node_and_annotate_score_alike(rclpy_context, checkpoint, trossen, tmp_path, monkeypatch, settings):
+@pytest.mark.parametrize("settings, progress_input", [(ScorerSettings(), False), (ScorerSettings("argmax", 0.3), False),
+                                                      (ScorerSettings(), True)])
+def test_node_and_annotate_score_alike(rclpy_context, checkpoints, trossen, tmp_path, monkeypatch, settings,
+                                       progress_input):
     from arm_ros.nodes.reward_node import PARAMS, LiveReward
+
+    checkpoint = checkpoints[progress_input]
 
     made: list[CausalScorer] = []
 

@@ -280,3 +280,29 @@ def test_class_balance_weighs_each_class_by_its_rarity(bags, tmp_path, capsys):
     weights = load_config(out_dir)[1]["train"]["class_weights"]
     assert len(weights) == 3 and weights[0] > 1 > weights[2], "regressions rare, progress common in the samples"
     assert "interval loss weights (regress, stagnant, progress): " + ", ".join(f"{w:.2f}" for w in weights) in err
+
+
+def test_progress_input_trains_on_the_progress_its_labels_reach(bags, tmp_path, capsys):
+    """`--progress-input`: each training window sees the progress its episode's labels had reached at its
+    first tick (core.progress.progress_before of the labels, with the task's statistics), and the
+    checkpoint is a progress-input model that `arm annotate` runs."""
+    from arm_ros.model.config import ModelConfig
+    from arm_ros.model.network import ArmModel
+    from arm_ros.training.dataset import label_progress_before
+    from arm_ros.training.train import window_progress
+
+    e = _episode([True] * 7, tmp_path)  # labels 0 1 1 0 1 1
+    cfg = ModelConfig(d_model=32, n_layers=1, n_heads=2, image_size=(32, 24), progress_input=True,
+                      ref_progress_steps=4.0, regress_fraction=0.5)
+    e.progress_in = label_progress_before(e, cfg)
+    assert e.progress_in.tolist() == pytest.approx([0, 0, 0.25, 0.5, 0.5, 0.75, 1.0])
+    batch = chunk_tensors([e], chunks_of([e], 5, 7), 7, 5)
+    assert window_progress(ArmModel(cfg), batch).tolist() == pytest.approx([0, 0, 0.25]), "windows start at 0, 1, 2"
+    assert window_progress(ArmModel(ModelConfig(d_model=32, n_layers=1, n_heads=2)), batch) is None
+
+    out_dir = tmp_path / "progress_input"
+    assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(out_dir), "--progress-input",
+                 "--cache", str(tmp_path / "cache"), *TINY]) == 0
+    assert load_config(out_dir)[0].progress_input is True
+    assert main(["annotate", str(bags / "bags"), "--model", str(out_dir), "--preset", "trossen_aloha",
+                 "--out", str(tmp_path / "ann"), "--cache", str(tmp_path / "cache")]) == 0
