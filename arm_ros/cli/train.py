@@ -73,6 +73,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--heads", type=int, default=None, help="(recipe)")
     tr.add_argument("--window", type=int, default=ModelConfig.window,
                     help=f"causal window in ticks (paper and default: {ModelConfig.window})")
+    add_progress_args(tr)
+    tr.add_argument("--class-balance", action="store_true",
+                    help="weigh each class of the interval loss by the inverse of its share of the labelled "
+                         "intervals (a person's), so the rare regressions count as much as progress")
+    add_cache_args(tr)
+    add_optimiser_args(tr)
+    tr.add_argument("--stage-baseline", action="store_true",
+                    help="train the SARM-style stage baseline instead (needs ground-truth progress)")
+    tr.set_defaults(handler=cmd_train)
+    register_eval(sub)
+
+
+def add_progress_args(tr: argparse.ArgumentParser) -> None:
+    """How the progress curve is made from the intervals, and whether the network sees it."""
     tr.add_argument("--anchor-hold", type=int, default=ModelConfig.anchor_hold, metavar="K",
                     help=f"completion must hold K ticks to anchor progress at 1 (default: {ModelConfig.anchor_hold})")
     tr.add_argument("--regress-fraction", type=float, default=None, metavar="RHO",
@@ -85,15 +99,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="the network also sees how far the task had got before each window (the progress its "
                          "own intervals accumulate; from the labels in training), so the end of a long task and "
                          "the end of its first stage, alike in 5 s, can differ")
-    tr.add_argument("--class-balance", action="store_true",
-                    help="weigh each class of the interval loss by the inverse of its share of the labelled "
-                         "intervals (a person's), so the rare regressions count as much as progress")
-    add_cache_args(tr)
-    add_optimiser_args(tr)
-    tr.add_argument("--stage-baseline", action="store_true",
-                    help="train the SARM-style stage baseline instead (needs ground-truth progress)")
-    tr.set_defaults(handler=cmd_train)
-    register_eval(sub)
 
 
 def add_optimiser_args(tr: argparse.ArgumentParser) -> None:
