@@ -2,8 +2,10 @@
 
 Step features are computed once per tick (`encode`); the aggregator then runs either
 - MIMO (offline, paper Sec. 3.3): windows of `window` ticks overlapping by one tick, so every
-  interval is predicted exactly once, batched across episodes in one forward pass; a short tail
-  window is padded by repeating its last frame and the padded predictions are dropped; or
+  interval is predicted exactly once, batched across episodes in one forward pass (one pass per
+  window position for a model with `progress_input`, whose windows see the progress the earlier
+  ones reached); a short tail window is padded by repeating its last frame and the padded
+  predictions are dropped; or
 - causal (`pipeline.scorer.CausalScorer`, the live node's path): at each tick the window of the
   last <= `window` valid steps, keeping the outputs of its newest frame.
 
