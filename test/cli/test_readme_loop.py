@@ -10,21 +10,18 @@ the page lists them, then presses Ctrl+C.
 """
 from __future__ import annotations
 
-import json
 import os
-import queue
 import re
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
 
 from arm_ros.core.labels import EpisodeLabels, load_labels
-from labeler.labelkit import call, put_labels
+from labeler.labelkit import Served, call, put_labels
 from test_docs_commands import ROOT, blocks, commands
 
 pytestmark = pytest.mark.slow
@@ -40,35 +37,13 @@ def readme_loop() -> list[str]:
     return commands(block.text)
 
 
-class Labelling:
-    """One `arm label` command as a person runs it in a terminal: started, its URL read from what it prints,
-    stopped with Ctrl+C (SIGINT to its process group)."""
+class Labelling(Served):
+    """One `arm label` command as a person runs it in a terminal, in bash as the README prints it; stopped
+    with Ctrl+C (SIGINT to its process group)."""
 
     def __init__(self, command: str, cwd: Path, env: dict[str, str]) -> None:
-        self.proc = subprocess.Popen(["bash", "-c", command], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-        self.url = self._wait_for_url()
+        super().__init__(["bash", "-c", command], cwd, env, TIMEOUT_S)
         self.base, self.token = self.url.split("/?token=")
-
-    def _pump(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.put(line)
-        self.lines.put("")
-
-    def _wait_for_url(self) -> str:
-        while True:
-            try:
-                line = self.lines.get(timeout=TIMEOUT_S)
-            except queue.Empty:
-                raise AssertionError(f"no URL in {TIMEOUT_S} s: {''.join(self.output)}") from None
-            self.output.append(line)
-            if not line:
-                raise AssertionError(f"exited {self.proc.wait()} before serving: {''.join(self.output)}")
-            if line.startswith("open http://"):
-                return line.split()[1]
 
     def get(self, path: str) -> dict | list:
         reply = call(f"{self.base}{path}", token=self.token)

@@ -52,12 +52,14 @@ def put_labels(base: str, index: int, labels: list, success: bool, etag: str | N
                 headers=sent, **kw)
 
 
-class LabelServer:
-    """`arm label` as a user runs it, on a free port; the URL is read from what it prints."""
+class Served:
+    """A command that serves `arm label`, started in its own session (as from a terminal); the URL is read
+    from what it prints."""
 
-    def __init__(self, args: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "arm_ros.cli", "label", *args, "--port", "0"], cwd=cwd,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    def __init__(self, argv: list[str], cwd: Path, env: dict[str, str] | None = None, timeout_s: float = 120) -> None:
+        self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, start_new_session=True)
+        self.timeout_s = timeout_s
         self.lines: queue.Queue[str] = queue.Queue()
         self.output: list[str] = []
         threading.Thread(target=self._pump, daemon=True).start()
@@ -71,14 +73,21 @@ class LabelServer:
     def _wait_for_url(self) -> str:
         while True:
             try:
-                line = self.lines.get(timeout=120)
+                line = self.lines.get(timeout=self.timeout_s)
             except queue.Empty:
-                raise AssertionError(f"arm label printed no URL in 120 s: {''.join(self.output)}") from None
+                raise AssertionError(f"arm label printed no URL in {self.timeout_s:g} s: {''.join(self.output)}") from None
             self.output.append(line)
             if not line:
                 raise AssertionError(f"arm label exited ({self.proc.wait()}): {''.join(self.output)}")
             if line.startswith("open http://127.0.0.1:"):
                 return line.split()[1]
+
+
+class LabelServer(Served):
+    """`arm label` as a user runs it, on a free port."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        super().__init__([sys.executable, "-m", "arm_ros.cli", "label", *args, "--port", "0"], cwd)
 
     def stop(self) -> None:
         self.proc.terminate()
