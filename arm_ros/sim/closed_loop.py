@@ -187,8 +187,9 @@ def start(policy: str, seed: int, slowdown: float = 1.0, rig: str = "default", r
 
 
 class _Relayed:
-    """gym-aloha's env, each `step` reported to `before(action)` first (the expert drives through it), and
-    a step that drives the physics invalid (dm_control's PhysicsError, raised on) to `failed()`."""
+    """gym-aloha's env, each `step` reported to `before(action)` first (the expert drives through it); a
+    step that drives the physics invalid (dm_control's PhysicsError) is reported to `failed()`, then
+    raised on."""
 
     def __init__(self, env, before, failed) -> None:
         self._env, self._before, self._failed = env, before, failed
