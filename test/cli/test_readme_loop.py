@@ -1,12 +1,12 @@
 """The README's "Training your own model" loop runs as written, end to end (issue 23): label 10 episodes,
 train, `arm queue` the 5 to label next, label them in the queue's order, evaluate.
 
-Each command of the README's block runs in bash, exactly as printed, in a scratch folder whose
-data/my_robot holds freshly recorded sim bags at the smallest scale (64x48 cameras at 2 Hz, script
-speed), named as the README names them and with their truth moved away, and whose data/my_robot_eval
-holds held-out bags with the truth beside them. The person at the browser is played by a client of
-`arm label`'s HTTP API (the page's own calls) who types the sim's truth for the episodes in the order
-the page lists them, then presses Ctrl+C.
+Each command of the README's block runs in bash, exactly as printed, in a scratch folder. Its
+data/my_robot holds freshly recorded sim bags at the smallest scale (the shortest variants, success,
+drop and miss, at script speed; 64x48 cameras at 2 Hz), named as the README names them and with
+their truth moved away; data/my_robot_eval holds held-out bags with the truth beside them. The
+person at the browser is played by a client of `arm label`'s HTTP API (the page's own calls) who
+types the sim's truth for the episodes in the order the page lists them, then presses Ctrl+C.
 """
 from __future__ import annotations
 
@@ -28,7 +28,8 @@ pytestmark = pytest.mark.slow
 
 BLOCK_MARK = "data/my_robot stands for your own recordings"
 TRAIN_EPISODES, EVAL_EPISODES = 16, 3
-RECORD = ["--slowdown", "1", "1", "--width", "64", "--height", "48", "--camera-hz", "2", "--workers", "2"]
+RECORD = ["--variants", "success,drop,miss", "--slowdown", "1", "1", "--width", "64", "--height", "48", "--camera-hz", "2",
+          "--workers", "2"]
 TIMEOUT_S = 600  # one command; `arm train`'s defaults take about a minute here
 
 
