@@ -133,7 +133,10 @@ class InterventionMonitor(Node):
 
     # -- takeover -------------------------------------------------------------------------------
     def on_flag(self, msg: Bool) -> None:
-        now = self.get_clock().now().nanoseconds
+        """The teleop flag, stamped with the node's clock, but never before the newest ArmReward taken in:
+        /clock and the rewards come on two topics, and a flag that comes after a tick was judged starts
+        (or ends) the takeover no earlier than that tick, however late the clock's own message is."""
+        now = max(self.get_clock().now().nanoseconds, self.last[0])
         if msg.data and not self.in_takeover:
             self.takeover_start(now, "teleop_flag")
         elif not msg.data and self.in_takeover:

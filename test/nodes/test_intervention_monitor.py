@@ -36,6 +36,8 @@ def streams(tmp_path_factory, trossen):
 class Harness:
     def __init__(self, rclpy_context, tmp_path: Path, *params: str) -> None:
         from arm_ros_msgs.msg import ArmReward, InterventionEvent
+        from builtin_interfaces.msg import Time
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Bool
@@ -45,6 +47,10 @@ class Harness:
         self.events: list[InterventionEvent] = []
         self.needed: list[bool] = []
         self.node.create_subscription(InterventionEvent, "/intervention_monitor/events", self.events.append, 100)
+        self.judged: set[int] = set()  # the stamps of ~/judged: the ticks the monitor has taken in
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(Time, "/intervention_monitor/judged",
+                                      lambda s: self.judged.add(s.sec * 10**9 + s.nanosec), latched)
         self.reward = self.node.create_publisher(ArmReward, "/reward_node/reward", 100)
         self.flag = self.node.create_publisher(Bool, "/teleop_active", 10)
         self.clock = self.node.create_publisher(Clock, "/clock", 10)
@@ -63,15 +69,20 @@ class Harness:
         self.clock.publish(msg)
 
     def play(self, messages, flag_at: dict[int, bool] | None = None) -> None:
+        """Publish each tick's /clock and ArmReward; at a tick of `flag_at`, the teleop flag once the monitor
+        has taken in that tick's reward (its ~/judged), and the next tick only once it has acted on the
+        flag: however far the monitor lags on a busy CPU, the takeover lands on that tick."""
         from arm_ros.nodes.ros_msgs import to_ros_reward
 
         for i, m in enumerate(messages):
             t = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
             self.set_clock(t)
-            if flag_at and i in flag_at:
-                self.rclpy.spin_once(self.node, timeout_sec=0.1)
-                self.flag.publish(self.Bool(data=flag_at[i]))
             self.reward.publish(to_ros_reward(m))
+            if flag_at and i in flag_at:
+                assert spin_until(self.node, lambda: t in self.judged, 30), f"the monitor never judged tick {i}"
+                kind, seen = (TAKEOVER_START if flag_at[i] else TAKEOVER_END), len(self.events)
+                self.flag.publish(self.Bool(data=flag_at[i]))
+                assert spin_until(self.node, lambda: kind in self.kinds()[seen:], 30), f"no takeover event at tick {i}"
             self.rclpy.spin_once(self.node, timeout_sec=0.1)
         spin_until(self.node, lambda: False, 1.0)
 
