@@ -194,13 +194,17 @@ def reconstruct_predictions(probs: np.ndarray, completion: np.ndarray, ref_steps
     return reconstruct(clean, comp, ref_steps, regress_fraction, mode, threshold, fragment, start, hold, sizes)
 
 
+def label_probs(labels: np.ndarray) -> np.ndarray:
+    """(N,) tri-state labels -> (N, 3) certain predictions (one-hot; an unlabelled interval stagnant)."""
+    labels = np.asarray(labels)
+    return np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
+
+
 def label_progress(labels: np.ndarray, completion: np.ndarray, ref_steps: float,
                    regress_fraction: float = 0.5, sizes: np.ndarray | None = None) -> np.ndarray:
-    """Progress a set of tri-state labels stands for: the labels as certain predictions (unlabelled
-    intervals stagnant), anchored by the completion target, through `reconstruct`."""
-    labels = np.asarray(labels)
-    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
-    return reconstruct(probs, completion, ref_steps, regress_fraction, "argmax", hold=1, sizes=sizes)
+    """Progress a set of tri-state labels stands for: the labels as certain predictions (`label_probs`),
+    anchored by the completion target, through `reconstruct`."""
+    return reconstruct(label_probs(labels), completion, ref_steps, regress_fraction, "argmax", hold=1, sizes=sizes)
 
 
 def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:

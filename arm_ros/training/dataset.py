@@ -28,7 +28,7 @@ from tqdm import tqdm
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, load_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import StepSizes, accumulate, progress_before, step_sizes
+from arm_ros.core.progress import StepSizes, accumulate, label_probs, progress_before, step_sizes
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.io.discover import bag_task, find_bags
@@ -112,10 +112,9 @@ def load_episodes(paths: Iterable[str | Path], preset: Preset, image_size: tuple
 def label_progress_before(e: Episode, cfg: ModelConfig) -> np.ndarray:
     """The progress input (core.progress.progress_before) the episode's labels stand for, per tick, with its
     task's statistics in `cfg`: what a progress-input model trains on (unlabelled intervals stagnant)."""
-    labels = e.labels.labels
-    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
     ref, rho = cfg.task_statistics(e.task_index)
-    return progress_before(probs, ref, rho, cfg.step_sizes(e.task_index).of(e.steps.state, e.steps.valid))
+    sizes = cfg.step_sizes(e.task_index).of(e.steps.state, e.steps.valid)
+    return progress_before(label_probs(e.labels.labels), ref, rho, sizes)
 
 
 def label_summary(episodes: list[Episode]) -> str:
@@ -152,7 +151,7 @@ def measured_regress_fraction(episodes: list[Episode]) -> float | None:
 def _fraction_ending_at(labels: np.ndarray, target: float, sizes: np.ndarray | None = None) -> float | None:
     """The regress fraction with which `labels` (steps of `sizes`) accumulate to `target` steps at the
     end, by bisection (the final count falls as the fraction grows); None if no fraction in [0, 1] does."""
-    probs = np.eye(3)[np.where(np.isin(labels, (-1, 0, 1)), labels + 1, 1)]
+    probs = label_probs(labels)
 
     def final(rho: float) -> float:
         return float(accumulate(probs, rho, "argmax", sizes=sizes)[-1])
