@@ -32,6 +32,7 @@ import os
 import shutil
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -422,7 +423,7 @@ def figure(rows: dict, path: Path, subtitle: str) -> None:
     ax.set_ylabel("held-out success %")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=8)
-    ax.set_title(subtitle, fontsize=8)
+    ax.set_title(textwrap.fill(subtitle, 95), fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
 

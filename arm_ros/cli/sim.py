@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "(default: transfer)")
     rec.add_argument("--variants", default=None,
                      help="comma-separated variants, cycled in order (default: all of the task's: transfer "
-                          "success,drop,regrasp,stall,miss; long success and drop/regrasp/stall/miss "
+                          "success,drop,regrasp,stall,miss, and letgo when named; long success and drop/regrasp/stall/miss "
                           "in stage 1, 2 or 3, e.g. drop2)")
     rec.add_argument("--slowdown", type=float, nargs=2, default=(1.0, 2.0), metavar=("MIN", "MAX"),
                      help="motion slowdown drawn per episode; 1 = script speed (default: 1.0 2.0)")
@@ -63,9 +63,9 @@ def cmd_sim_record(args: argparse.Namespace) -> int:
     task = TASKS[args.task]
     variants = ([v.strip() for v in args.variants.split(",") if v.strip()] if args.variants is not None
                 else list(task.variants))
-    unknown = [v for v in variants if v not in task.variants]
+    unknown = [v for v in variants if v not in task.all_variants]
     if unknown or not variants:
-        raise ArmError(f"unknown variants {unknown} of task {task.name}; choose from {', '.join(task.variants)}")
+        raise ArmError(f"unknown variants {unknown} of task {task.name}; choose from {', '.join(task.all_variants)}")
     if args.seed_start + args.episodes > EVAL_SEED_START and not args.eval_seeds:
         raise ArmError(f"seeds {args.seed_start}..{args.seed_start + args.episodes - 1} reach {EVAL_SEED_START}+, "
                        "which are kept for external evaluation; pass --eval-seeds to use them")

@@ -5,8 +5,13 @@ ticks (hysteresis) one of these holds:
 - regress_k_of_n: at least k of the last n ticks were regressive;
 - progress_drop:  progress fell at least `drop_delta` below its running maximum;
 - stagnant:       no progressive tick for `stagnant_s` seconds while not complete.
-It clears after `clear_ticks` consecutive ticks where none holds. The same `InterventionRules`
-runs in the monitor node and in `arm monitor` over annotated bags.
+None holds at a tick whose completion probability reaches `completion_threshold`, and the stagnant
+clock starts over there (waiting after the task is done is not a stall). Complete is that tick's
+verdict, not a latch: a cube read as complete and then dropped, or one completion spike on a
+knocked-over cube (both seen in the live DAgger rollouts, docs/dagger_experiment.md), no longer
+silences the monitor for the rest of the rollout. It clears after `clear_ticks` consecutive ticks
+where none holds. The same `InterventionRules` runs in the monitor node and in `arm monitor` over
+annotated bags.
 """
 from __future__ import annotations
 
@@ -53,16 +58,15 @@ class InterventionRules:
         self.firing = 0
         self.quiet = 0
         self.active = False
-        self.complete = False
 
     def evidence(self, t_ns: int, advantage: int, progress: float, completion: float) -> str | None:
         """The first rule that holds at this tick, or None."""
         self.recent.append(advantage)
         self.best = max(self.best, progress)
-        self.complete = self.complete or completion >= self.cfg.completion_threshold
-        if advantage > 0 or self.last_progressive_ns is None:
+        complete = completion >= self.cfg.completion_threshold
+        if advantage > 0 or complete or self.last_progressive_ns is None:
             self.last_progressive_ns = t_ns
-        if self.complete:
+        if complete:
             return None
         if sum(a < 0 for a in self.recent) >= self.cfg.regress_k:
             return "regress_k_of_n"

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-VARIANTS = ("success", "drop", "regrasp", "stall", "miss")
+VARIANTS = ("success", "drop", "regrasp", "stall", "miss", "letgo")  # tasks.VARIANTS + tasks.TRANSFER_EXTRA
 MEET = np.array([0.0, 0.5, 0.25])  # where the cube changes hands
 OPEN, CLOSED = 1.0, 0.0  # gym-aloha's normalised gripper command
 # Grip-site offsets from the cube centre: the right gripper holds the cube's +x half from above,
@@ -146,6 +146,11 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
     right += [Segment(1.5 * k, fixed_target(MEET, "pick", CLOSED))]
     t_meet = sum(s.duration for s in right)
     right_release, left_take = handover_segments(k)
+    if variant == "letgo":  # the left gripper turns its fingers flat once it has carried the cube away, and
+        away = MEET + [-0.10, 0, 0.02]  # opens: the cube falls to the table
+        left_take = left_take[:-1] + [Segment(0.8 * k, fixed_target(away, "flat", CLOSED)),
+                                      Segment(0.4 * k, fixed_target(away, "flat", OPEN)),
+                                      Segment(2.0 * k, None)]
     return right + right_release, [Segment(max(0.0, t_meet - LEFT_LEAD * k), None), *left_take]
 
 

@@ -8,6 +8,9 @@ from types import ModuleType
 
 # Spelled out here (not imported from the scripts) so that the CLI can list them without loading scipy.
 VARIANTS = ("success", "drop", "regrasp", "stall", "miss")
+# Opt-in transfer variant, named explicitly (not in the default cycle, so recordings keep their mix): the
+# left gripper takes the cube and then lets it fall, a failure after the task looked complete.
+TRANSFER_EXTRA = ("letgo",)
 STAGES = 3  # of the long task
 LONG_VARIANTS = ("success", *(f"{flaw}{k}" for k in range(1, STAGES + 1) for flaw in VARIANTS[1:]))
 
@@ -16,10 +19,15 @@ LONG_VARIANTS = ("success", *(f"{flaw}{k}" for k in range(1, STAGES + 1) for fla
 class SimTask:
     name: str
     instruction: str
-    variants: tuple[str, ...]
+    variants: tuple[str, ...]  # the default cycle of `arm sim record`
     xml: str  # gym-aloha's model file, patched with the cameras (arm_ros.sim.scene)
     env_task: str  # gym_aloha.tasks.sim's task class: physics reset and reward
     module: str  # timelines(), state(), observe(), progress() and OBJECT_JOINT for this task
+    extra: tuple[str, ...] = ()  # variants recorded only when named
+
+    @property
+    def all_variants(self) -> tuple[str, ...]:
+        return self.variants + self.extra
 
     @property
     def driver(self) -> ModuleType:
@@ -33,7 +41,7 @@ class SimTask:
 
 TASKS = {t.name: t for t in (
     SimTask("transfer", "transfer the cube from the right gripper to the left gripper", VARIANTS,
-            "bimanual_viperx_transfer_cube.xml", "TransferCubeTask", "arm_ros.sim.transfer"),
+            "bimanual_viperx_transfer_cube.xml", "TransferCubeTask", "arm_ros.sim.transfer", TRANSFER_EXTRA),
     SimTask("long", "pass the cube to the left gripper three times, putting it down between passes",
             LONG_VARIANTS, "bimanual_viperx_transfer_cube.xml", "TransferCubeTask",
             "arm_ros.sim.long_horizon"),

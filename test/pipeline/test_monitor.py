@@ -43,6 +43,16 @@ def test_a_stall_raises_only_after_stagnant_s_and_never_when_complete():
     assert feed(InterventionRules(cfg), done) == []
 
 
+def test_complete_is_each_ticks_verdict_not_a_latch():
+    """A task read as complete and then undone (the cube let go after the handover, or one completion
+    spike on a knocked-over cube) still raises; waiting while complete never does."""
+    rising = [(1, 0.2 * i, 0.1) for i in range(5)] + [(1, 1.0, 0.9), (0, 1.0, 0.9)]
+    fell = [(-1, 0.36, 0.2), (0, 0.36, 0.1), (0, 0.36, 0.1)]
+    assert feed(InterventionRules(), rising + fell) == [(8, REQUEST, "progress_drop")]
+    idle = [(0, 1.0, 0.9)] * 12 + [(0, 1.0, 0.4)] * 3  # complete for 12 s, then the completion dips
+    assert feed(InterventionRules(MonitorConfig(stagnant_s=5.0)), rising + idle) == []
+
+
 def test_arm_monitor_replays_annotations(tmp_path, capsys):
     assert main(["annotate", str(BAGS), "--preset", "trossen_aloha", "--out", str(tmp_path / "ann"), "--mode",
                  "causal", "--no-plots", "--no-mcap"]) == 0

@@ -14,7 +14,7 @@ from arm_ros.sim.scene import model_path
 
 pytestmark = pytest.mark.slow
 
-EXPECTED_SUCCESS = {"success": True, "drop": False, "regrasp": True, "stall": True, "miss": False}
+EXPECTED_SUCCESS = {"success": True, "drop": False, "regrasp": True, "stall": True, "miss": False, "letgo": False}
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def test_variant_outcome_and_labels(episodes, variant):
     labels = np.array(s["labels"])
     assert len(labels) == len(s["tick_ns"]) - 1
     assert labels.tolist() == labels_from_progress(np.array(s["progress"])).tolist()
-    if variant in ("drop", "regrasp", "miss"):
+    if variant in ("drop", "regrasp", "miss", "letgo"):
         assert (labels == -1).any()  # the drop or the empty lift is a regression
     else:
         assert not (labels == -1).any()
@@ -45,6 +45,10 @@ def test_variant_outcome_and_labels(episodes, variant):
     if variant == "regrasp":
         first_drop = int(np.argmax(labels == -1))
         assert (labels[first_drop:] == 1).sum() >= 3  # progress resumes after the drop
+    if variant == "letgo":  # the task was complete (the left gripper held the cube up), then the cube fell
+        ticks = np.array(s["progress"])
+        first_full = int(np.argmax(ticks >= 1.0))
+        assert ticks[first_full] == 1.0 and (labels[first_full:] == -1).any() and ticks[-1] < 0.2
 
 
 def test_bag_reads_back_and_truth_lines_up(episodes, trossen):

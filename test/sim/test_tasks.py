@@ -9,7 +9,7 @@ import yaml
 from arm_ros.cli import main
 from arm_ros.sim import long_horizon, script
 from arm_ros.sim.record import EpisodeSpec, plan, record_episode, simulate
-from arm_ros.sim.tasks import TASKS, VARIANTS
+from arm_ros.sim.tasks import TASKS, TRANSFER_EXTRA, VARIANTS
 
 SEED = 4  # seed 3's third handover slips out of the left gripper (docs/sim.md)
 
@@ -25,7 +25,7 @@ def test_instruction_in_metadata_and_truth(tmp_path):
 
 
 def test_task_names_and_refusals(tmp_path, capsys):
-    assert VARIANTS == script.VARIANTS
+    assert VARIANTS + TRANSFER_EXTRA == script.VARIANTS == TASKS["transfer"].all_variants
     assert [s.name for s in plan(2, 5, ["success"], (1, 1))] == ["episode_0005_success", "episode_0006_success"]
     assert plan(1, 7, ["drop2"], (1, 1), task="long")[0].name == "long_0007_drop2"
     assert main(["sim", "record", "--out", str(tmp_path), "--task", "long", "--variants", "drop4"]) == 2
