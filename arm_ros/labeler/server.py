@@ -276,3 +276,8 @@ def serve(app: ASGIApp, sock: socket.socket) -> None:
 
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off"))
     server.run(sockets=[sock])
+    if server.should_exit:
+        # Stopped by a signal. uvicorn re-raises it once stopped, but inside asyncio's runner a re-raised
+        # SIGINT only cancels the main task, and a test once saw the process exit 0 on Ctrl+C: end as a
+        # terminal's Ctrl+C ends a program (`arm` turns this into exit status 130).
+        raise KeyboardInterrupt
