@@ -33,8 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "(default: transfer)")
     rec.add_argument("--variants", default=None,
                      help="comma-separated variants, cycled in order (default: all of the task's: transfer "
-                          "success,drop,regrasp,stall,miss, and letgo when named; long success and drop/regrasp/stall/miss "
-                          "in stage 1, 2 or 3, e.g. drop2)")
+                          "success,drop,regrasp,stall,miss, and letgo when named; long success and "
+                          "drop/regrasp/stall/miss in stage 1, 2 or 3, e.g. drop2)")
     rec.add_argument("--slowdown", type=float, nargs=2, default=(1.0, 2.0), metavar=("MIN", "MAX"),
                      help="motion slowdown drawn per episode; 1 = script speed (default: 1.0 2.0)")
     rec.add_argument("--warp", type=float, default=1.0, metavar="W",
