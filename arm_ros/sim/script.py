@@ -145,12 +145,7 @@ def build(variant: str, rng: np.random.RandomState, slowdown: float) -> tuple[li
         right += [Segment(rng.uniform(2.5, 4.0) * k, None)]
     right += [Segment(1.5 * k, fixed_target(MEET, "pick", CLOSED))]
     t_meet = sum(s.duration for s in right)
-    right_release, left_take = handover_segments(k)
-    if variant == "letgo":  # the left gripper turns its fingers flat once it has carried the cube away, and
-        away = MEET + [-0.10, 0, 0.02]  # opens: the cube falls to the table
-        left_take = left_take[:-1] + [Segment(0.8 * k, fixed_target(away, "flat", CLOSED)),
-                                      Segment(0.4 * k, fixed_target(away, "flat", OPEN)),
-                                      Segment(2.0 * k, None)]
+    right_release, left_take = handover_segments(k, let_go=variant == "letgo")
     return right + right_release, [Segment(max(0.0, t_meet - LEFT_LEAD * k), None), *left_take]
 
 
@@ -167,18 +162,25 @@ def pick_segments(k: float) -> list[Segment]:
     ]
 
 
-def handover_segments(k: float) -> tuple[list[Segment], list[Segment]]:
+def handover_segments(k: float, let_go: bool = False) -> tuple[list[Segment], list[Segment]]:
     """The handover at MEET once the right arm has brought the cube there: the right arm's (hold, let go,
-    back off) and the left arm's (to the side of the cube, grasp, take it away). The left arm's segments
-    start LEFT_LEAD * k before the right arm arrives, the right arm's when it has."""
+    back off) and the left arm's (to the side of the cube, grasp, take it away; with `let_go`, the letgo
+    variant's failure after that: turn the fingers flat and open, and the cube falls to the table). The
+    left arm's segments start LEFT_LEAD * k before the right arm arrives, the right arm's when it has."""
     right = [Segment(3.0 * k, None),
              Segment(0.6 * k, fixed_target(MEET, "pick", OPEN)),
              Segment(1.0 * k, fixed_target(MEET + [0.10, 0, 0.05], "pick", OPEN)),
              Segment(1.0 * k, None)]
+    away = MEET + [-0.10, 0, 0.02]
     left = [Segment(2.0 * k, fixed_target(MEET + [-0.12, 0, 0], "side", OPEN)),
             Segment(1.5 * k, _cube(LEFT_GRASP, "side", OPEN)),
             Segment(0.6 * k, _cube(LEFT_GRASP, "side", CLOSED)),
             Segment(0.9 * k, None),
-            Segment(1.0 * k, fixed_target(MEET + [-0.10, 0, 0.02], "side", CLOSED)),
-            Segment(1.0 * k, None)]
+            Segment(1.0 * k, fixed_target(away, "side", CLOSED))]
+    if let_go:
+        left += [Segment(0.8 * k, fixed_target(away, "flat", CLOSED)),
+                 Segment(0.4 * k, fixed_target(away, "flat", OPEN)),
+                 Segment(2.0 * k, None)]
+    else:
+        left += [Segment(1.0 * k, None)]
     return right, left
