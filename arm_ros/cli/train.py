@@ -22,7 +22,7 @@ from arm_ros.model.config import ENCODERS, ModelConfig
 from arm_ros.training.config import DEFAULT_RECIPE, RECIPES, STEP_SIZES, LabelOptions, TrainConfig
 
 RECIPE_FLAGS = {"d_model": "--d-model", "n_layers": "--layers", "n_heads": "--heads", "epochs": "--epochs",
-                "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
+                "max_steps": "--max-steps", "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup"}
 
 
 def add_label_args(p: argparse.ArgumentParser) -> None:
@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_sampling_args(tr, rate_default=1.0)
     tr.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT_RECIPE,
                     help="defaults for the flags below marked (recipe): cold-start (tens of episodes; d 128, "
-                         "4 layers, 4 heads, 30 epochs, batch 32, lr 3e-4, 100 warm-up steps) or paper (d 512, "
+                         "4 layers, 4 heads, 30 epochs within 2200 steps, batch 32, lr 3e-4, 100 warm-up steps) or paper (d 512, "
                          f"8 layers, 8 heads, 2 epochs, batch 64, lr 5e-5, 1000 warm-up) (default: {DEFAULT_RECIPE})")
     tr.add_argument("--encoder", choices=ENCODERS, default=ModelConfig.encoder)
     tr.add_argument("--clip-path", default="", help="local CLIP ViT-B/32 (Hugging Face directory) for --encoder clip")
@@ -103,6 +103,8 @@ def add_progress_args(tr: argparse.ArgumentParser) -> None:
 
 def add_optimiser_args(tr: argparse.ArgumentParser) -> None:
     tr.add_argument("--epochs", type=int, default=None, help="(recipe)")
+    tr.add_argument("--max-steps", type=int, default=None, metavar="N",
+                    help="train fewer whole epochs when --epochs would pass N optimizer steps; 0: no budget (recipe)")
     tr.add_argument("--batch-size", type=int, default=None, help="windows per optimizer step (recipe)")
     tr.add_argument("--lr", type=float, default=None, help="AdamW learning rate (recipe)")
     tr.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay, help="(paper: 1e-3)")
@@ -165,7 +167,7 @@ def train_config(args: argparse.Namespace, recipe: dict):
 
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ArmError(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
-    return TrainConfig(epochs=recipe["epochs"], batch_size=recipe["batch_size"], lr=recipe["lr"],
+    return TrainConfig(epochs=recipe["epochs"], max_steps=recipe["max_steps"], batch_size=recipe["batch_size"], lr=recipe["lr"],
                        weight_decay=args.weight_decay, warmup_steps=recipe["warmup_steps"], bf16=args.bf16,
                        augment=not args.no_augment, feature_noise=args.feature_noise,
                        camera_dropout=args.camera_dropout, chunk=args.chunk,

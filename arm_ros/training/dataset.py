@@ -175,13 +175,19 @@ def recovery_regress_fraction(episodes: list[Episode], steps: StepSizes = StepSi
     """The regress fraction tri-state labels alone imply: a successful episode that regressed and
     recovered ends complete, as a clean one does, so its net accumulated steps should equal the
     clean successful episodes' mean progressive count. Solved per such episode, averaged; None
-    without both kinds of successful episodes (human/sim labels only)."""
+    without both kinds of successful episodes (human/sim labels only).
+
+    Also None when the recovered episodes count, on average, no more progressive steps than the clean
+    ones: the recovery was as quick as the spread between clean episodes (a dropped peg picked up
+    where it fell), so the labels cannot tell what a fall lost. Solving anyway gives about 0, a
+    regressive second that loses nothing, and a drop that never shows in the curve."""
     done = [e for e in episodes if e.labels.success and e.labels.source != "pseudo"]
     clean = [progressive_count(e, steps) for e in done if not (e.labels.labels == -1).any()]
-    if not clean:
+    recovered = [e for e in done if (e.labels.labels == -1).any()]
+    if not clean or not recovered or np.mean([progressive_count(e, steps) for e in recovered]) <= np.mean(clean):
         return None
     found = [_fraction_ending_at(e.labels.labels, float(np.mean(clean)), steps.of(e.steps.state, e.steps.valid))
-             for e in done if (e.labels.labels == -1).any()]
+             for e in recovered]
     found = [f for f in found if f is not None]
     return float(np.mean(found)) if found else None
 
@@ -230,8 +236,10 @@ def index_tasks(episodes: list[Episode], tasks: Sequence[str]) -> None:
 def dataset_statistics(episodes: list[Episode], fraction: float | None = None, step_size: str = "seconds") -> dict:
     """Normalisation, tasks and reconstruction statistics stored in the checkpoint: the reference step
     count (`reference_steps`) and the regress fraction (`fraction` if given, else `regress_fraction`)
-    over all episodes, and the same per task, where a task without a successful episode (or whose
-    labels say nothing about regressions) takes the pooled value; 10 steps and 0.5 when nothing tells.
+    per task, where a task without a successful episode (or whose labels say nothing about regressions)
+    takes the pooled value: the reference over all episodes, the fraction the mean of the tasks' own
+    (a recovery counted against another task's clean episodes would say nothing); 10 steps and 0.5
+    when nothing tells.
     `step_size` "motion" also stores the motion scale (`motion_scale`, pooled and per task) and counts
     the reference steps in its sizes; "seconds" counts seconds (STEP_SIZES)."""
     if step_size not in STEP_SIZES:
@@ -244,12 +252,12 @@ def dataset_statistics(episodes: list[Episode], fraction: float | None = None, s
     task_scale = [(motion_scale(eps, spread) or scale) if scale else 0.0 for eps in per_task]
     pooled = StepSizes(scale, tuple(spread))
     ref = reference_steps(episodes, pooled) or 10.0
-    rho = regress_fraction(episodes, pooled) if fraction is None else fraction
-    rho = DEFAULT_REGRESS_FRACTION if rho is None else rho
     own = [StepSizes(v, tuple(spread)) for v in task_scale]
     task_ref = [reference_steps(eps, st) or ref for eps, st in zip(per_task, own)]
-    task_rho = [rho if fraction is not None or (r := regress_fraction(eps, st)) is None else r
-                for eps, st in zip(per_task, own)]
+    found = [None if fraction is not None else regress_fraction(eps, st) for eps, st in zip(per_task, own)]
+    known = [r for r in found if r is not None]
+    rho = fraction if fraction is not None else float(np.mean(known)) if known else DEFAULT_REGRESS_FRACTION
+    task_rho = [rho if r is None else r for r in found]
     return {"state_mean": tuple(states.mean(0).tolist()), "state_std": tuple(spread.tolist()),
             "ref_progress_steps": ref, "regress_fraction": rho, "tasks": tasks,
             "task_ref_progress_steps": tuple(task_ref), "task_regress_fractions": tuple(task_rho),

@@ -108,10 +108,11 @@ def train_stage(train_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out
     heads = StageHeads(model.cfg).to(tc.device).train()
     per_tick = [dict(zip(("stage", "frac"), stage_targets(e.labels.progress))) for e in train_eps]
     gen = torch.Generator().manual_seed(tc.seed)
-    steps = -(-len(chunks_of(train_eps, cfg.window, tc.chunk)) // chunks_per_batch(tc, cfg.window)) * tc.epochs
+    per_epoch = -(-len(chunks_of(train_eps, cfg.window, tc.chunk)) // chunks_per_batch(tc, cfg.window))
+    epochs = tc.epochs_within(per_epoch)  # ARM's step budget, so the two train alike
     params = [p for p in model.parameters() if p.requires_grad] + list(heads.parameters())
-    opt, sched = optimizer(params, tc, steps)
-    for epoch in range(tc.epochs):
+    opt, sched = optimizer(params, tc, per_epoch * epochs)
+    for epoch in range(epochs):
         losses, seconds, _ = run_epoch(model, train_eps, tc, opt, sched, gen, f"stage epoch {epoch + 1}",
                                     stage_loss(heads), per_tick)
         log(f"stage epoch {epoch + 1}  loss {np.mean(losses):.4f}  seconds {seconds:.1f}")

@@ -309,7 +309,11 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
     model = prepare(train_eps, val_eps, cfg, tc, cache_dir)
     gen = torch.Generator().manual_seed(tc.seed)
     steps_per_epoch = math.ceil(len(chunks_of(train_eps, cfg.window, tc.chunk)) / chunks_per_batch(tc, cfg.window))
-    opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * tc.epochs)
+    epochs = tc.epochs_within(steps_per_epoch)
+    if epochs < tc.epochs:
+        log(f"{tc.epochs} epochs of {steps_per_epoch} steps would pass the budget of {tc.max_steps} optimizer steps: "
+            f"training {epochs} (--max-steps)")
+    opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * epochs)
     result, best, first = TrainResult(model), math.inf, 0
     meta = {"train_episodes": [str(e.bag) for e in train_eps], "val_episodes": [str(e.bag) for e in val_eps],
             "train": dict(tc.__dict__)}
@@ -317,12 +321,12 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
     state = resume_state.load_state(out, run) if resume else None
     if state is not None:
         first, best = _restore(state, model, opt, sched, gen, result)
-        log(f"resuming after epoch {first}/{tc.epochs} from {resume_state.resume_dir(out)}")
+        log(f"resuming after epoch {first}/{epochs} from {resume_state.resume_dir(out)}")
         if state["threads"] != torch.get_num_threads():  # matmul reductions split by thread: last bits differ
             log(f"note: the run started with {state['threads']} threads and resumes with {torch.get_num_threads()}: "
                 f"pass --threads {state['threads']} for the weights an uninterrupted run gives")
-    for epoch in range(first, tc.epochs):
-        losses, seconds, cpu = run_epoch(model, train_eps, tc, opt, sched, gen, f"epoch {epoch + 1}/{tc.epochs}")
+    for epoch in range(first, epochs):
+        losses, seconds, cpu = run_epoch(model, train_eps, tc, opt, sched, gen, f"epoch {epoch + 1}/{epochs}")
         result.optimizer_steps += len(losses)
         result.seconds += seconds
         result.cpu_seconds += cpu

@@ -170,6 +170,24 @@ def test_no_checkpoint_means_failure(bags, tmp_path, capsys):
     assert rc == 2 and "no run of 20 valid ticks in the held-out bags" in capsys.readouterr().err
 
 
+def test_step_budget_trains_fewer_whole_epochs(bags, tmp_path, capsys):
+    """More data than the recipe's epochs suit: whole epochs within --max-steps, the schedule spanning them."""
+    out = tmp_path / "m"
+    at = TINY.index("--epochs")
+    tiny = TINY[:at] + TINY[at + 2:]
+    assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(out),
+                 "--cache", str(tmp_path / "cache"), *tiny, "--epochs", "6", "--max-steps", "9"]) == 0
+    err = capsys.readouterr().err
+    per_epoch = int(re.search(r"6 epochs of (\d+) steps would pass the budget of 9 optimizer steps: training (\d+)",
+                              err).group(1))
+    epochs = 9 // per_epoch
+    assert per_epoch > 1 and 1 <= epochs < 6 and f"{epochs * per_epoch} optimizer steps in" in err
+    assert len(load_config(out)[1]["history"]) == epochs
+    assert TrainConfig(epochs=6, max_steps=0).epochs_within(100) == 6  # 0: no budget
+    assert TrainConfig(epochs=6, max_steps=5).epochs_within(100) == 1  # at least one epoch
+    assert TrainConfig(epochs=30, max_steps=2200).epochs_within(72) == 30  # within the budget: untouched
+
+
 @pytest.mark.parametrize("flags, match", [
     (["--window", "1"], "window must be an integer >= 2"),
     (["--d-model", "30", "--heads", "4"], "d_model \\(30\\) must be divisible by n_heads \\(4\\)"),
@@ -212,6 +230,10 @@ def test_regress_fraction_implied_by_recovered_episodes(tmp_path):
     assert dataset_statistics(clean + [recovered])["regress_fraction"] == pytest.approx(1 / 3, abs=1e-6)
     assert dataset_statistics(clean + [recovered], fraction=0.6)["regress_fraction"] == 0.6
     assert dataset_statistics(clean)["regress_fraction"] == 0.5  # nothing to go on
+    # a recovery no longer than a clean run (the fall's loss hidden in the spread): 0 would fit, nothing is implied
+    quick = episode([1, 1, -1, 1, 1, 0])
+    assert recovery_regress_fraction(clean + [quick]) is None
+    assert dataset_statistics(clean + [quick])["regress_fraction"] == 0.5
 
 
 def test_eval_reports_both_progress_errors_per_episode(tmp_path, capsys):
