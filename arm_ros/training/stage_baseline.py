@@ -32,15 +32,7 @@ from arm_ros.pipeline.backends import StepEncoder
 from arm_ros.pipeline.engine import Engine, load_engine
 from arm_ros.training.config import TrainConfig
 from arm_ros.training.dataset import Episode
-from arm_ros.training.train import (
-    chunks_of,
-    chunks_per_batch,
-    optimizer,
-    prepare,
-    run_epoch,
-    unfold,
-    window_inputs,
-)
+from arm_ros.training.train import optimizer, prepare, run_epoch, steps_per_epoch, unfold, window_inputs
 
 STAGE_BANDS = (0.0, 0.3, 0.55, 0.8)  # reach, grasp and lift, carry, handover (lower bounds of progress)
 STAGE_WEIGHTS = "stage_heads.safetensors"
@@ -108,7 +100,7 @@ def train_stage(train_eps: list[Episode], cfg: ModelConfig, tc: TrainConfig, out
     heads = StageHeads(model.cfg).to(tc.device).train()
     per_tick = [dict(zip(("stage", "frac"), stage_targets(e.labels.progress))) for e in train_eps]
     gen = torch.Generator().manual_seed(tc.seed)
-    per_epoch = -(-len(chunks_of(train_eps, cfg.window, tc.chunk)) // chunks_per_batch(tc, cfg.window))
+    per_epoch = steps_per_epoch(train_eps, cfg.window, tc)
     epochs = tc.epochs_within(per_epoch)  # ARM's step budget, so the two train alike
     params = [p for p in model.parameters() if p.requires_grad] + list(heads.parameters())
     opt, sched = optimizer(params, tc, per_epoch * epochs)

@@ -226,6 +226,15 @@ def chunks_per_batch(tc: TrainConfig, window: int) -> int:
     return max(1, round(tc.batch_size / (tc.chunk - window + 1)))
 
 
+def steps_per_epoch(episodes: list[Episode], window: int, tc: TrainConfig) -> int:
+    """The most optimizer steps an epoch can take: its random chunk offset adds a leading chunk to each
+    long run, so the count varies with the offset. The schedule spans the most, so that the learning
+    rate never reaches 0 before the last step, and a step budget holds whatever the offsets."""
+    per_batch = chunks_per_batch(tc, window)
+    return max(math.ceil(len(chunks_of(episodes, window, tc.chunk, offset)) / per_batch)
+               for offset in range(tc.chunk - window + 1))
+
+
 def optimizer(params: list[torch.nn.Parameter], tc: TrainConfig, total_steps: int):
     """AdamW with linear warm-up (at most 10 % of training) and cosine decay to 0."""
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
@@ -308,12 +317,12 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
     clean_cache(cache_dir)
     model = prepare(train_eps, val_eps, cfg, tc, cache_dir)
     gen = torch.Generator().manual_seed(tc.seed)
-    steps_per_epoch = math.ceil(len(chunks_of(train_eps, cfg.window, tc.chunk)) / chunks_per_batch(tc, cfg.window))
-    epochs = tc.epochs_within(steps_per_epoch)
+    per_epoch = steps_per_epoch(train_eps, cfg.window, tc)
+    epochs = tc.epochs_within(per_epoch)
     if epochs < tc.epochs:
-        log(f"{tc.epochs} epochs of {steps_per_epoch} steps would pass the budget of {tc.max_steps} optimizer steps: "
+        log(f"{tc.epochs} epochs of up to {per_epoch} steps would pass the budget of {tc.max_steps} optimizer steps: "
             f"training {epochs} (--max-steps)")
-    opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, steps_per_epoch * epochs)
+    opt, sched = optimizer([p for p in model.parameters() if p.requires_grad], tc, per_epoch * epochs)
     result, best, first = TrainResult(model), math.inf, 0
     meta = {"train_episodes": [str(e.bag) for e in train_eps], "val_episodes": [str(e.bag) for e in val_eps],
             "train": dict(tc.__dict__)}

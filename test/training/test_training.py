@@ -4,6 +4,7 @@ checkpoint failing loudly."""
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 from pathlib import Path
@@ -21,7 +22,7 @@ from arm_ros.pipeline.cache import EpisodeSteps
 from arm_ros.testing.clip_random import save_random_clip
 from arm_ros.training.config import LabelOptions, TrainConfig
 from arm_ros.training.dataset import Episode, load_episodes
-from arm_ros.training.train import chunk_tensors, chunks_of, unfold
+from arm_ros.training.train import chunk_tensors, chunks_of, chunks_per_batch, steps_per_epoch, unfold
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
 NAMES = ("episode_0900_regrasp", "episode_0901_drop", "episode_0902_stall")
@@ -101,6 +102,15 @@ def _episode(valid: list[bool], tmp_path: Path, weight: float = 1.0) -> Episode:
     return Episode(Path("e"), steps, labels, weight)
 
 
+def test_the_schedule_spans_the_longest_epoch(tmp_path):
+    """An epoch's random chunk offset changes its step count: the schedule counts the most, so the
+    learning rate never reaches 0 while steps remain (and a step budget holds)."""
+    eps = [_episode([True] * n, tmp_path) for n in (30, 17, 9)]
+    tc = TrainConfig(chunk=8, batch_size=4)  # one chunk per step
+    counts = [math.ceil(len(chunks_of(eps, 5, tc.chunk, offset)) / chunks_per_batch(tc, 5)) for offset in range(4)]
+    assert len(set(counts)) > 1 and steps_per_epoch(eps, 5, tc) == max(counts)
+
+
 @pytest.mark.parametrize("offset", [0, 1, 3, 5])
 def test_chunks_hold_every_window_once(offset, tmp_path):
     valid = [True] * 9 + [False] + [True] * 3 + [False] + [True] * 20
@@ -178,10 +188,10 @@ def test_step_budget_trains_fewer_whole_epochs(bags, tmp_path, capsys):
     assert main(["train", str(bags / "bags"), "--labels", str(bags / "human"), "--out", str(out),
                  "--cache", str(tmp_path / "cache"), *tiny, "--epochs", "6", "--max-steps", "9"]) == 0
     err = capsys.readouterr().err
-    per_epoch = int(re.search(r"6 epochs of (\d+) steps would pass the budget of 9 optimizer steps: training (\d+)",
-                              err).group(1))
-    epochs = 9 // per_epoch
-    assert per_epoch > 1 and 1 <= epochs < 6 and f"{epochs * per_epoch} optimizer steps in" in err
+    found = re.search(r"6 epochs of up to (\d+) steps would pass the budget of 9 optimizer steps: training (\d+)", err)
+    per_epoch, epochs = int(found.group(1)), int(found.group(2))
+    assert per_epoch > 1 and epochs == 9 // per_epoch and 1 <= epochs < 6
+    assert int(re.search(r"(\d+) optimizer steps in", err).group(1)) <= 9
     assert len(load_config(out)[1]["history"]) == epochs
     assert TrainConfig(epochs=6, max_steps=0).epochs_within(100) == 6  # 0: no budget
     assert TrainConfig(epochs=6, max_steps=5).epochs_within(100) == 1  # at least one epoch
