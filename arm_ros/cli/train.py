@@ -88,7 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def add_progress_args(tr: argparse.ArgumentParser) -> None:
     """How the progress curve is made from the intervals, and whether the network sees it."""
     tr.add_argument("--anchor-hold", type=int, default=ModelConfig.anchor_hold, metavar="K",
-                    help=f"completion must hold K ticks to anchor progress at 1 (default: {ModelConfig.anchor_hold})")
+                    help=f"completion must hold K ticks to anchor progress at 1; offline, a run that it then leaves for K "
+                         f"ticks does not anchor (default: {ModelConfig.anchor_hold})")
     tr.add_argument("--regress-fraction", type=float, default=None, metavar="RHO",
                     help="progress lost per regressive second (default: measured on labels with progress, else 0.5)")
     tr.add_argument("--step-size", choices=STEP_SIZES, default=TrainConfig.step_size,

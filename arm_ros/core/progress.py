@@ -12,10 +12,13 @@ the checkpoint stores rho measured on its training set.
 Offline, the completion head anchors the curve: P = 1 at the anchor and the accumulated
 increments before it are scaled so the start is 0 (eq. in Sec. 3.3). The anchor is the first tick
 of the first run of `hold` consecutive ticks (default 2) whose completion probability reaches the
-threshold; a run that reaches the episode's last tick anchors however short it is (the episode
-ended complete), and a run that starts at the episode's first tick is ignored (a task is not
-complete before anything happened; such a run would make the whole curve 1). One spike of
-completion therefore no longer decides the curve. We chose a held run over the
+threshold; a run that reaches the episode's last valid tick anchors however short it is (the
+episode ended complete), and a run that starts at the episode's first tick is ignored (a task is
+not complete before anything happened; such a run would make the whole curve 1). One spike of
+completion therefore no longer decides the curve. Nor does a run that completion leaves again for
+`hold` ticks or more: the task went on, so that state was not the end (a long task's stages can end
+alike: docs/training.md, "Three tasks, one checkpoint"), and a later run anchors instead. The
+live node cannot see what follows and snaps at the first held run. We chose a held run over the
 completion-weighted estimate (a blend of 1 and the accumulated curve weighted by completion)
 because the live node can apply the same rule causally, and a run is what a person reads off the
 plot. Episodes without an anchor are scaled by the dataset's reference step count (the mean
@@ -151,13 +154,21 @@ def progress_before(probs: np.ndarray, ref_steps: float, regress_fraction: float
 
 def anchor_tick(completion: np.ndarray, threshold: float = 0.5, hold: int = HOLD_TICKS) -> int | None:
     """The first tick of the first run of >= `hold` ticks with completion >= threshold (a run
-    reaching the last tick counts whatever its length; a run starting at tick 0 never does)."""
-    done = np.nan_to_num(np.asarray(completion, dtype=np.float64)) >= threshold
+    reaching the last valid tick counts whatever its length; a run starting at tick 0 never does),
+    unless completion then stays below the threshold for `hold` ticks or more: the search starts
+    again after such a stretch. An invalid (NaN) tick breaks a run; trailing ones do not count."""
+    completion = np.asarray(completion, dtype=np.float64)
+    valid = np.flatnonzero(~np.isnan(completion))
+    done = np.nan_to_num(completion[:valid[-1] + 1 if len(valid) else 0]) >= threshold
     edges = np.diff(np.r_[0, done.astype(np.int8), 0])
-    for start, stop in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
-        if start > 0 and (stop - start >= hold or stop == len(done)):
-            return int(start)
-    return None
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    anchor = None
+    for start, stop, after in zip(starts, stops, np.r_[starts[1:], len(done)]):
+        if anchor is None and start > 0 and (stop - start >= hold or stop == len(done)):
+            anchor = int(start)
+        if after - stop >= hold:  # completion lost: that run was not the end
+            anchor = None
+    return anchor
 
 
 def reconstruct(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float = 0.5,
@@ -176,22 +187,16 @@ def reconstruct(probs: np.ndarray, completion: np.ndarray, ref_steps: float, reg
     return np.clip(progress, 0, 1).astype(np.float32)
 
 
-def clean_predictions(probs: np.ndarray, completion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Model outputs with NaN where a tick or interval touched an invalid tick -> unknown intervals
-    count as stagnant, unknown ticks as not complete."""
-    probs = np.asarray(probs, dtype=np.float64)
-    clean = np.where(np.isnan(probs).any(1, keepdims=True), STAGNANT, probs)
-    return clean, np.nan_to_num(np.asarray(completion, dtype=np.float64), nan=0.0)
-
-
 def reconstruct_predictions(probs: np.ndarray, completion: np.ndarray, ref_steps: float, regress_fraction: float,
                             mode: str = "expected", threshold: float = 0.5, hold: int = HOLD_TICKS,
                             fragment: bool = False, start: float = 0.0, sizes: np.ndarray | None = None
                             ) -> np.ndarray:
     """`reconstruct` over raw model outputs (N-1 interval probabilities and N completions, NaN
-    where invalid): what `arm annotate` and `arm eval` both report."""
-    clean, comp = clean_predictions(probs, completion)
-    return reconstruct(clean, comp, ref_steps, regress_fraction, mode, threshold, fragment, start, hold, sizes)
+    where invalid): what `arm annotate` and `arm eval` both report. An interval that touched an
+    invalid tick counts as stagnant; the anchor reads the invalid ticks itself (`anchor_tick`)."""
+    probs = np.asarray(probs, dtype=np.float64)
+    clean = np.where(np.isnan(probs).any(1, keepdims=True), STAGNANT, probs)
+    return reconstruct(clean, completion, ref_steps, regress_fraction, mode, threshold, fragment, start, hold, sizes)
 
 
 def label_probs(labels: np.ndarray) -> np.ndarray:

@@ -106,9 +106,9 @@ def test_one_completion_spike_does_not_anchor():
     spike = np.array([0, 0, 0.9, 0, 0, 0, 0, 0, 0])
     assert anchor_tick(spike) is None
     assert np.allclose(reconstruct(p, spike, ref_steps=5), np.clip(accumulate(p, 0.5) / 5, 0, 1))
-    held = np.array([0, 0, 0, 0, 0, 0.8, 0.9, 0.1, 0])
-    assert anchor_tick(held) == 5  # two ticks in a row
-    assert anchor_tick(held, hold=3) is None  # configurable
+    held = np.array([0, 0, 0, 0, 0, 0.8, 0.9, 0.1, 0.9])
+    assert anchor_tick(held) == 5  # two ticks in a row; one tick below does not lose it
+    assert anchor_tick(held, hold=3) == 8  # configurable: then only the run at the end anchors
     out = reconstruct(p, held, ref_steps=50)
     assert np.allclose(out[:6], [0, 0.25, 0.5, 0.5, 0.75, 1])  # 4 steps up to the anchor
 
@@ -120,6 +120,19 @@ def test_anchor_at_the_first_tick_is_ignored():
     out = reconstruct(p, early, ref_steps=8)
     assert np.allclose(out, [0, 0.125, 0.25, 0.375, 0.5])  # scaled by the reference, not pinned at 1
     assert anchor_tick(np.array([0.9, 0.9, 0.1, 0.9, 0.9])) == 3  # a later run still anchors
+
+
+def test_a_run_that_completion_leaves_does_not_anchor():
+    """The long task's stages end alike (docs/training.md, "Three tasks, one checkpoint"): completion
+    held at the end of stage 2, then the task went on and ended complete. The run it left is no end."""
+    p = probs(P, P, S, S, P, P, S, S)
+    stage_end = np.array([0, 0, 0.7, 0.6, 0.2, 0.1, 0.1, 0.8, 0.9])
+    assert anchor_tick(stage_end) == 7
+    assert np.allclose(reconstruct(p, stage_end, ref_steps=50), [0, 0.25, 0.5, 0.5, 0.5, 0.75, 1, 1, 1])
+    undone = np.array([0, 0, 0.7, 0.8, 0.9, 0.2, 0.1])  # completed, then lost for the rest of the episode
+    assert anchor_tick(undone) is None
+    assert anchor_tick(undone, hold=3) == 2  # two ticks below: not lost at hold 3
+    assert anchor_tick(np.array([0, 0, 0.8, 0.9, np.nan, np.nan])) == 2  # invalid ticks at the end lose nothing
 
 
 def test_a_run_that_reaches_the_end_anchors_however_short():
