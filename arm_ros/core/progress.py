@@ -32,6 +32,7 @@ final state.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -217,6 +218,36 @@ def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:
     known = np.asarray(completion, dtype=np.float64)
     known = known[~np.isnan(known)]
     return bool(len(known) and known[-1] >= threshold)
+
+
+def _logit(p: np.ndarray | float) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.log(p / (1 - p))
+
+
+def success_threshold(successes: Sequence[float], failures: Sequence[float], default: float = 0.5) -> float:
+    """The final-state success threshold a task's labelled episodes call for, from the final completions
+    of its successful and its failed ones: of the cuts between two neighbouring values (at their midpoint
+    in logit space), the one that calls the most of each kind right (the mean of the two recalls), the
+    nearest to `default` among equals; `default` itself when it does as well, or without both kinds.
+
+    Why: the completion head is trained on every window, and where a task's stages end alike (a cube
+    passed three times) most windows that look like its end are not, so the head gives the real end a
+    low probability. The final states of episodes are a population of their own, and this places the
+    cut where that population says."""
+    s, f = np.asarray(successes, np.float64), np.asarray(failures, np.float64)
+    if not len(s) or not len(f):
+        return default
+    edges = np.unique(_logit(np.r_[s, f]))
+    cuts = 1 / (1 + np.exp(-(edges[1:] + edges[:-1]) / 2))
+
+    def recall(t: float) -> float:
+        return float(np.mean(s >= t) + np.mean(f < t)) / 2
+
+    best = max((recall(t) for t in cuts), default=0.0)
+    if recall(default) >= best:
+        return default
+    return float(min((t for t in cuts if recall(t) == best), key=lambda t: abs(_logit(t) - _logit(default))))
 
 
 class RunningProgress:

@@ -44,7 +44,8 @@ def frozen_encoder_digest(model: ArmModel) -> str:
 
 # config fields added after checkpoints were published: left out of model_id while empty (their default),
 # so an old checkpoint keeps its id
-ADDED_FIELDS = ("task_ref_progress_steps", "task_regress_fractions", "step_scale", "task_step_scales", "progress_input")
+ADDED_FIELDS = ("task_ref_progress_steps", "task_regress_fractions", "step_scale", "task_step_scales", "progress_input",
+                "task_success_thresholds")
 
 
 def model_id(path: str | Path, model: ArmModel | None = None) -> str:

@@ -53,6 +53,11 @@ class ModelConfig:
     # empty in checkpoints from before tasks were learned: the pooled pair then applies to every task
     task_ref_progress_steps: tuple[float, ...] = ()
     task_regress_fractions: tuple[float, ...] = ()
+    # the completion an episode's final state needs to be called successful, per task in `tasks` order:
+    # `arm train` places it between its training episodes' final completions (core.progress.
+    # success_threshold), since where a task's stages end alike the head gives the real end only a low
+    # probability; empty in checkpoints from before it: the scorer's completion threshold then decides
+    task_success_thresholds: tuple[float, ...] = ()
     # how much a progressive second counts (core.progress.StepSizes): 0 = one step each; above 0 its
     # motion in state_std units over this mean motion of a progressive training second; per task too
     step_scale: float = 0.0
@@ -64,6 +69,13 @@ class ModelConfig:
         if index is None or not self.task_ref_progress_steps:
             return self.ref_progress_steps, self.regress_fraction
         return self.task_ref_progress_steps[index], self.task_regress_fractions[index]
+
+    def success_threshold(self, index: int | None) -> float | None:
+        """The final-state success threshold of the task at `index` (None for an instruction outside
+        `tasks` or a checkpoint without them: the scorer's completion threshold applies)."""
+        if index is None or not self.task_success_thresholds:
+            return None
+        return self.task_success_thresholds[index]
 
     def step_sizes(self, index: int | None) -> StepSizes:
         """How much a progressive second counts for the task at `index` (None or an old checkpoint:
@@ -126,6 +138,10 @@ class ModelConfig:
         elif not all(r > 0 for r in self.task_ref_progress_steps) or \
                 not all(0 <= f <= 1 for f in self.task_regress_fractions):
             out.append("task_ref_progress_steps must be positive and task_regress_fractions in [0, 1]")
+        if len(self.task_success_thresholds) not in (0, len(self.tasks)) or \
+                not all(0 < t <= 1 for t in self.task_success_thresholds):
+            out.append(f"task_success_thresholds needs one value in (0, 1] per task ({len(self.tasks)}) or none, "
+                       f"got {list(self.task_success_thresholds)!r}")
         if len(self.task_step_scales) not in (0, len(self.tasks)):
             out.append(f"task_step_scales needs one value per task ({len(self.tasks)}) or none, "
                        f"got {len(self.task_step_scales)}")

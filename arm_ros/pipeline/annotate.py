@@ -145,8 +145,9 @@ def annotate_episodes(engine: Engine, episodes: Sequence[EncodedEpisode], opts: 
                                    [e.start for e in episodes], [e.task for e in episodes])
     else:
         results = [causal_predictions(engine, e.features, e.steps, opts, e.start, e.task) for e in episodes]
-    return [EpisodeAnnotation.of_steps(e.name, e.steps, *r, opts.scoring.completion_threshold,
-                                       engine.task_of(e.task).instruction) for e, r in zip(episodes, results)]
+    tasks = [engine.task_of(e.task) for e in episodes]
+    return [EpisodeAnnotation.of_steps(e.name, e.steps, *r, opts.scoring.completion_threshold, t.instruction,
+                                       t.success_threshold) for e, r, t in zip(episodes, results, tasks)]
 
 
 # bumped whenever the same bag, model and options would annotate differently (the resume key below)
@@ -390,12 +391,12 @@ def emit_pseudo_labels(path: Path, a: EpisodeAnnotation, confidence: float, hold
     """Labels in the training format (`arm train --labels` reads them): the tri-state where the model
     is confident (>= confidence), null elsewhere, with each interval's probability; success by the
     final-state rule, and a completion target that, as for a person's labels, holds from the anchor
-    (`core.progress.anchor_tick`) to the end in successful episodes."""
+    (`core.progress.anchor_tick` at the same threshold) to the end in successful episodes."""
     probs = a.probs[1:]
     known = ~np.isnan(probs).any(1)
     labels = [int(p.argmax()) - 1 if ok and p.max() >= confidence else None for p, ok in zip(probs, known)]
     completion = np.zeros(len(a.tick_ns), int)
-    anchor = anchor_tick(a.completion, a.completion_threshold, hold)
+    anchor = anchor_tick(a.completion, a.decision_threshold, hold)
     if a.success and anchor is not None:
         completion[anchor:] = 1
     return write_labels(path, a.episode, a.tick_ns, labels, a.success, "pseudo", completion=completion,

@@ -38,15 +38,16 @@ class EpisodeAnnotation:
     warnings: list[str] = field(default_factory=list)
     completion_threshold: float = 0.5  # the completion threshold the annotation was made with
     task: str = ""  # the instruction the episode was scored as (core.tasks); "" when none was named
+    success_threshold: float | None = None  # the task's final-state bar (EngineTask); None: completion_threshold
 
     @classmethod
     def of_steps(cls, name: str, steps: EpisodeSteps, probs: np.ndarray, completion: np.ndarray,
                  progress: np.ndarray, window_start: np.ndarray, completion_threshold: float,
-                 task: str = "") -> EpisodeAnnotation:
+                 task: str = "", success_threshold: float | None = None) -> EpisodeAnnotation:
         """The annotation of `steps` from the model's per-tick outputs: the ticks, validity and stamps are
         the steps' own, so every producer (annotate, the labeller, eval) builds it the same way."""
         return cls(name, steps.tick_ns, steps.valid, probs, completion, progress, window_start, steps.newest_ns,
-                   steps.frame_ns, list(steps.warnings), completion_threshold, task)
+                   steps.frame_ns, list(steps.warnings), completion_threshold, task, success_threshold)
 
     @property
     def advantage(self) -> np.ndarray:
@@ -56,9 +57,14 @@ class EpisodeAnnotation:
         return adv
 
     @property
+    def decision_threshold(self) -> float:
+        """The completion the final state needs: the task's success threshold where the checkpoint has one."""
+        return self.completion_threshold if self.success_threshold is None else self.success_threshold
+
+    @property
     def success(self) -> bool:
         """The final state is complete (core.progress.final_state_success)."""
-        return final_state_success(self.completion, self.completion_threshold)
+        return final_state_success(self.completion, self.decision_threshold)
 
     def save(self, path: Path) -> None:
         """Written atomically: a part file that exists is a finished bag (annotate's resume relies on it)."""
@@ -66,7 +72,8 @@ class EpisodeAnnotation:
             np.savez(f, episode=self.episode, tick_ns=self.tick_ns, valid=self.valid, probs=self.probs,
                      completion=self.completion, progress=self.progress, window_start=self.window_start,
                      newest_ns=self.newest_ns, frame_ns=self.frame_ns, warnings=np.array(self.warnings, dtype=str),
-                     completion_threshold=self.completion_threshold, task=self.task)
+                     completion_threshold=self.completion_threshold, task=self.task,
+                     success_threshold=np.nan if self.success_threshold is None else self.success_threshold)
 
     @classmethod
     def load(cls, path: Path) -> EpisodeAnnotation:
@@ -74,7 +81,9 @@ class EpisodeAnnotation:
             return cls(str(z["episode"]), z["tick_ns"], z["valid"], z["probs"], z["completion"], z["progress"],
                        z["window_start"], z["newest_ns"], z["frame_ns"], list(z["warnings"]),
                        float(z["completion_threshold"]) if "completion_threshold" in z else 0.5,
-                       str(z["task"]) if "task" in z else "")
+                       str(z["task"]) if "task" in z else "",
+                       float(z["success_threshold"]) if "success_threshold" in z and np.isfinite(z["success_threshold"])
+                       else None)
 
 
 def reward_messages(a: EpisodeAnnotation, model_id: str) -> Iterator[tuple[int, object]]:

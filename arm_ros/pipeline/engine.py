@@ -42,6 +42,7 @@ class EngineTask:
     regress_fraction: float
     note: str = ""
     steps: StepSizes = StepSizes()  # how much a progressive second counts (ModelConfig.step_sizes)
+    success_threshold: float | None = None  # final-state success bar (ModelConfig.success_threshold)
 
 
 class Engine:
@@ -102,7 +103,8 @@ class Engine:
     def _new_task(self, instruction: str) -> EngineTask:
         if instruction in self.cfg.tasks:
             index = self.cfg.tasks.index(instruction)
-            return EngineTask(instruction, index, *self.cfg.task_statistics(index), steps=self.cfg.step_sizes(index))
+            return EngineTask(instruction, index, *self.cfg.task_statistics(index), steps=self.cfg.step_sizes(index),
+                              success_threshold=self.cfg.success_threshold(index))
         if self.model.encoder.trainable:
             raise ArmError(f"{self.model_path or 'model'}: task {instruction!r} is not one of the checkpoint's tasks "
                            f"{list(self.cfg.tasks)}")

@@ -24,7 +24,8 @@ Per episode, over the intervals still to label (labelable, not labelled by a per
 - fall      the largest MIMO p(regress): the progress curve falls there, and a predicted regression is
             the rare class the loop learns worst;
 - success   |person's success flag - the model's final completion|, when a person's labels file gives
-            the flag (0 without one: the model's own flag is no evidence against itself);
+            the flag (0 without one: the model's own flag is no evidence against itself), the completion
+            rescaled so that the task's success threshold reads 0.5;
 - entropy, windows, causal: (mean + max) / 2 of the interval values, so both an episode the model is
             unsure of throughout and one second it cannot decide count.
 
@@ -231,24 +232,29 @@ def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: Hum
            **{k: 0.0 if done else _spread(masked[k]) for k in ("entropy", "windows", "causal")}}
     terms = {k: WEIGHTS[k] * v for k, v in raw.items()}
     t_s = (steps.tick_ns - steps.tick_ns[0]) / NS
-    reason = "labelled by a person" if done else _reason(terms, raw, masked, mimo, t_s, human, final)
+    reason = "labelled by a person" if done else _reason(terms, raw, masked, mimo, t_s, human)
     return EpisodeRank(Path(bag), episode.name, 0.0 if done else sum(terms.values()), terms, reason, done,
                        signals, mimo)
 
 
 def _final_completion(a: EpisodeAnnotation) -> float:
-    """The model's completion at the last valid tick: what its success flag is decided on."""
+    """The model's completion at the last valid tick, what its success flag is decided on, rescaled
+    piecewise linearly so that the task's success threshold reads 0.5 (the person's flag is 0 or 1)."""
     valid = np.flatnonzero(np.isfinite(a.completion))
-    return float(a.completion[valid[-1]]) if len(valid) else 0.0
+    if not len(valid):
+        return 0.0
+    c, t = float(a.completion[valid[-1]]), a.decision_threshold
+    return 0.5 * c / t if c < t else 0.5 + 0.5 * (c - t) / max(1 - t, 1e-9)
 
 
 def _reason(terms: dict[str, float], raw: dict[str, float], masked: dict[str, np.ndarray], mimo: EpisodeAnnotation,
-            t_s: np.ndarray, human: HumanLabels | None, final: float) -> str:
+            t_s: np.ndarray, human: HumanLabels | None) -> str:
     """The largest weighted term in words, with the second it is about."""
     key = max(terms, key=lambda k: terms[k])
     if key == "success":
         said = "successful" if human and human.success else "failed"
-        return f"labelled {said} but final completion {final:.2f}"
+        last = mimo.completion[np.flatnonzero(np.isfinite(mimo.completion))[-1]]
+        return f"labelled {said} but final completion {last:.2f} (success from {mimo.decision_threshold:.2f})"
     values = masked["p_regress" if key == "fall" else key]
     i = _peak(values)
     if i < 0:

@@ -39,6 +39,8 @@ from arm_ros.pipeline.engine import load_engine
 from arm_ros.training import resume as resume_state
 from arm_ros.training.config import TrainConfig
 from arm_ros.training.dataset import Episode, dataset_statistics, index_tasks, label_progress_before
+from arm_ros.training.success import calibrate_success
+
 
 @dataclass(frozen=True)
 class Chunk:
@@ -351,6 +353,9 @@ def train(train_eps: list[Episode], val_eps: list[Episode], cfg: ModelConfig, tc
             save_checkpoint(model, out, {**meta, "history": result.history})
             result.saved = True
         resume_state.save_state(out, _state(run, epoch + 1, best, model, opt, sched, gen, result))
+    if result.saved:  # before finish: a run killed here resumes to this step
+        for line in calibrate_success(Path(out), train_eps, tc.device, cache_dir):
+            log(line)
     resume_state.finish(out)
     return result
 

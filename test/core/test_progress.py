@@ -14,6 +14,7 @@ from arm_ros.core.progress import (
     motion_sizes,
     reconstruct,
     reconstruct_predictions,
+    success_threshold,
 )
 
 P, S, R = [0, 0, 1], [0, 1, 0], [1, 0, 0]
@@ -147,6 +148,21 @@ def test_success_is_the_final_state_at_the_configured_threshold():
     assert final_state_success(np.array([0, 0.9, 0.7, np.nan]))  # the last valid tick decides
     assert not final_state_success(np.array([0, 0.9, 0.7, np.nan]), threshold=0.8)
     assert not final_state_success(np.array([np.nan, np.nan]))
+
+
+def test_success_threshold_cuts_between_the_final_states_only_where_the_default_fails():
+    """A task whose stages end alike: its successes end at 0.22-0.45, its failures at 0.03-0.07, so 0.5
+    calls no success right; the cut is at the logit midpoint of the gap. Where 0.5 already separates
+    them, or one kind is missing, or nothing separates better, 0.5 stays."""
+    cut = success_threshold([0.22, 0.28, 0.45], [0.03, 0.07])
+    logit = lambda p: np.log(p / (1 - p))  # noqa: E731
+    assert cut == pytest.approx(1 / (1 + np.exp(-(logit(0.07) + logit(0.22)) / 2)))
+    assert 0.07 < cut < 0.22
+    assert success_threshold([0.9, 0.95], [0.05, 0.3]) == 0.5
+    assert success_threshold([0.3], []) == 0.5 and success_threshold([], [0.1]) == 0.5
+    assert success_threshold([0.4, 0.6], [0.45, 0.1]) == 0.5  # no cut calls more right than 0.5
+    assert success_threshold([0.3, 0.35], [0.1, 0.32]) == pytest.approx(
+        1 / (1 + np.exp(-(logit(0.32) + logit(0.35)) / 2))), "the best cut, one failure above a success"
 
 
 def test_reconstruct_predictions_counts_unknown_intervals_as_stagnant():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ FIELDS = ("tick_ns", "valid", "probs", "completion", "progress", "window_start",
 
 def same(a: EpisodeAnnotation, b: EpisodeAnnotation) -> bool:
     return (a.episode == b.episode and a.warnings == b.warnings and a.completion_threshold == b.completion_threshold
-            and all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in FIELDS))
+            and a.success_threshold == b.success_threshold and all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in FIELDS))
 
 
 @pytest.mark.parametrize("mode", ["mimo", "causal"])
@@ -47,6 +48,9 @@ def test_annotate_episodes_is_what_annotate_writes(tmp_path, trossen, mode):
     assert [a.episode for a in direct] == list(NAMES) and all(same(a, b) for a, b in zip(direct, written))
     direct[0].save(tmp_path / "part.npz")
     assert same(EpisodeAnnotation.load(tmp_path / "part.npz"), direct[0])
+    own_bar = replace(direct[0], success_threshold=0.25)  # a checkpoint with the task's success threshold
+    own_bar.save(tmp_path / "bar.npz")
+    assert same(EpisodeAnnotation.load(tmp_path / "bar.npz"), own_bar) and own_bar.decision_threshold == 0.25
 
 
 @pytest.mark.parametrize("bad", [{"rule": "bogus"}, {"horizon": 0}, {"fps": 0.0}])

@@ -73,7 +73,8 @@ def test_interrupted_state_is_refused_without_resume_or_with_other_settings(bag,
     (resume_dir(out) / STATE).unlink()
     shutil.rmtree(out)
     train(episodes, [], cfg, tc, out, log=logged.append, cache_dir=bag / "cache", resume=True)
-    assert not resume_dir(out).exists() and len(logged) == tc.epochs
+    assert not resume_dir(out).exists() and sum(line.startswith("epoch ") for line in logged) == tc.epochs
+    assert logged[-1].startswith("task ") and "successful from" in logged[-1], "then the success threshold"
 
 
 @pytest.mark.slow

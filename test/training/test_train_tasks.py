@@ -1,6 +1,7 @@
 """`arm train` learns every task in its data: the sample bags as two instructions (one from its
 metadata.yaml, two from their labels files), a checkpoint that lists both with each task's own
-statistics, windows that carry their episode's task, and `arm eval` per task and overall."""
+statistics and success threshold, windows that carry their episode's task, and `arm eval` per task and
+overall."""
 from __future__ import annotations
 
 import json
@@ -55,6 +56,27 @@ def test_the_checkpoint_lists_every_task_with_its_own_statistics(trained, capsys
     assert cfg.task_ref_progress_steps[0] != cfg.task_ref_progress_steps[1]
     # neither task alone has a clean and a recovered success: both take the pooled regress fraction
     assert cfg.task_regress_fractions == pytest.approx((cfg.regress_fraction,) * 2)
+
+
+def test_each_task_has_its_own_success_threshold_and_the_scorer_uses_it(trained, tmp_path, capsys):
+    """The checkpoint stores a final-state success threshold per task (the regrasp task has no failed
+    episode to place one on: 0.5); an annotation of an episode decides its success by its task's."""
+    root, out = trained
+    cfg, meta = load_config(out)
+    assert len(cfg.task_success_thresholds) == 2 and cfg.task_success_thresholds[0] == 0.5
+    assert all(0 < t <= 1 for t in cfg.task_success_thresholds)
+    strict = tmp_path / "strict"  # the same weights, the regrasp task's bar at 1, the transfer task's near 0
+    shutil.copytree(out, strict)
+    meta["config"]["task_success_thresholds"] = [1.0, 1e-6]
+    (strict / "config.json").write_text(json.dumps(meta))
+    report = tmp_path / "eval.json"
+    for name in TASK_OF:
+        shutil.copytree(root / "bags" / name, tmp_path / "held" / name)
+        shutil.copy(root / "bags" / f"{name}.labels.json", tmp_path / "held" / f"{name}.labels.json")
+    assert main(["eval", str(tmp_path / "held"), "--model", str(strict), "--json", str(report),
+                 "--cache", str(root / "cache"), "--preset", "trossen_aloha"]) == 0
+    called = {r["episode"]: r["predicted_success"] for r in json.loads(report.read_text())["ARM"]["per_episode"]}
+    assert called == {"episode_0900_regrasp": False, "episode_0901_drop": True, "episode_0902_stall": True}
 
 
 def test_windows_carry_their_episode_task_and_the_task_reaches_the_network(trained):
