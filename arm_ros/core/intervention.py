@@ -3,7 +3,9 @@
 A request is raised, with the rule that fired as its reason, when for `raise_ticks` consecutive
 ticks (hysteresis) one of these holds:
 - regress_k_of_n: at least k of the last n ticks were regressive;
-- progress_drop:  progress fell at least `drop_delta` below its running maximum;
+- progress_drop:  progress fell at least `drop_delta` below its running maximum over the ticks
+                  that were not complete (the live progress reads 1 while completion holds and
+                  falls back to the accumulated one after: core.progress.RunningProgress);
 - stagnant:       no progressive tick for `stagnant_s` seconds while not complete.
 None holds at a tick whose completion probability reaches `completion_threshold`, and the stagnant
 clock starts over there (waiting after the task is done is not a stall). Complete is that tick's
@@ -62,12 +64,12 @@ class InterventionRules:
     def evidence(self, t_ns: int, advantage: int, progress: float, completion: float) -> str | None:
         """The first rule that holds at this tick, or None."""
         self.recent.append(advantage)
-        self.best = max(self.best, progress)
         complete = completion >= self.cfg.completion_threshold
         if advantage > 0 or complete or self.last_progressive_ns is None:
             self.last_progressive_ns = t_ns
         if complete:
             return None
+        self.best = max(self.best, progress)  # not the 1 of a complete tick: the live snap is withdrawn after it
         if sum(a < 0 for a in self.recent) >= self.cfg.regress_k:
             return "regress_k_of_n"
         if self.best - progress >= self.cfg.drop_delta:

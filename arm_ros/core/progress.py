@@ -251,9 +251,14 @@ def success_threshold(successes: Sequence[float], failures: Sequence[float], def
 
 
 class RunningProgress:
-    """Causal progress for the live node: accumulate steps scaled by the reference step count,
-    snap to 1 once completion has held for `hold` consecutive ticks (not counting a run that began
-    at the episode's first tick), stay in [0, 1]. `reset()` at an episode boundary."""
+    """Causal progress for the live node: accumulate steps scaled by the reference step count, stay in
+    [0, 1], and read 1 while completion holds: from the `hold`-th consecutive tick at or over the
+    threshold (not counting a run that began at the episode's first tick) for as long as it stays
+    there. At the first tick under the threshold the snap is withdrawn and the progress is the
+    accumulated one again: where a long task's stages end alike the head can hold completion at a
+    stage end, and the task goes on (offline, a run that completion leaves does not anchor either:
+    `anchor_tick`). The snap is that tick's verdict, not a latch, as the monitor's complete is.
+    `reset(start)` at an episode boundary."""
 
     def __init__(self, ref_steps: float, regress_fraction: float = 0.5, mode: str = "expected",
                  threshold: float = 0.5, hold: int = HOLD_TICKS) -> None:
@@ -261,8 +266,8 @@ class RunningProgress:
         self.hold = hold
         self.reset()
 
-    def reset(self) -> None:
-        self.value = 0.0
+    def reset(self, start: float = 0.0) -> None:
+        self.value = self.accumulated = start  # published; accumulated without the snap
         self.run = 0  # consecutive confident ticks so far
         self.ticks = 0
         self.run_from_start = False
@@ -272,13 +277,12 @@ class RunningProgress:
         progress."""
         if probs is not None:
             weights = class_weights(np.asarray(probs)[None], self.mode)[0]
-            raw = step(self.value * self.ref_steps, weights, self.regress_fraction, size)
-            self.value = float(np.clip(raw / self.ref_steps, 0, 1))
+            raw = step(self.accumulated * self.ref_steps, weights, self.regress_fraction, size)
+            self.accumulated = float(np.clip(raw / self.ref_steps, 0, 1))
         confident = completion >= self.threshold
         if confident and self.run == 0:
             self.run_from_start = self.ticks == 0
         self.run = self.run + 1 if confident else 0
         self.ticks += 1
-        if self.run >= self.hold and not self.run_from_start:
-            self.value = 1.0
+        self.value = 1.0 if self.run >= self.hold and not self.run_from_start else self.accumulated
         return self.value

@@ -55,8 +55,7 @@ class CausalScorer:
         """A new episode: an empty window and the progress at `start` (a DAgger fragment starts where
         the policy left the task, its progress_before)."""
         self.steps.clear()
-        self.running.reset()
-        self.running.value = start
+        self.running.reset(start)
         self.accumulated = start * self.task.ref_steps
 
     def _before(self) -> float:

@@ -96,9 +96,23 @@ def test_running_progress_snaps_clamps_and_resets():
     assert run.update(np.array(R), 0.0) == 0.0  # everything lost
     assert run.update(np.array(R), 0.0) == 0.0  # never below 0
     assert run.update(np.array(S), 0.7) == 1.0  # confident completion
-    assert run.update(np.array(P), 0.1) == 1.0  # never above 1
+    assert run.update(np.array(P), 0.9) == 1.0  # never above 1
     run.reset()
     assert run.value == 0.0
+
+
+def test_running_progress_withdraws_the_snap_when_completion_is_lost():
+    """A long task's stage end held complete for two ticks reads 1, and the next tick under the
+    threshold reads the progress accumulated so far again (the task went on), as the stages after add
+    to it; the progress of a fragment starts where the policy left it."""
+    run = RunningProgress(ref_steps=6, regress_fraction=0.5, mode="argmax")
+    run.update(None, 0.0)
+    assert [run.update(np.array(P), 0.0) for _ in range(2)] == pytest.approx([1 / 6, 2 / 6])
+    assert [run.update(np.array(S), c) for c in (0.6, 0.6, 0.6)] == pytest.approx([2 / 6, 1, 1])  # the stage end
+    assert run.update(np.array(P), 0.1) == pytest.approx(3 / 6), "the task went on: the stage after it counts"
+    assert run.update(np.array(R), 0.1) == pytest.approx(1.5 / 6)  # a regression loses half the progress
+    run.reset(start=0.5)
+    assert run.update(None, 0.0) == 0.5 and run.update(np.array(P), 0.0) == pytest.approx(0.5 + 1 / 6)
 
 
 def test_one_completion_spike_does_not_anchor():
