@@ -237,13 +237,16 @@ def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: Hum
                        signals, mimo)
 
 
-def _final_completion(a: EpisodeAnnotation) -> float:
-    """The model's completion at the last valid tick, what its success flag is decided on, rescaled
-    piecewise linearly so that the task's success threshold reads 0.5 (the person's flag is 0 or 1)."""
+def _last_completion(a: EpisodeAnnotation) -> float:
+    """The model's completion at the last valid tick (0 without one): what its success flag is decided on."""
     valid = np.flatnonzero(np.isfinite(a.completion))
-    if not len(valid):
-        return 0.0
-    c, t = float(a.completion[valid[-1]]), a.decision_threshold
+    return float(a.completion[valid[-1]]) if len(valid) else 0.0
+
+
+def _final_completion(a: EpisodeAnnotation) -> float:
+    """`_last_completion` rescaled piecewise linearly so that the task's success threshold reads 0.5, as
+    a value to hold against the person's flag (0 or 1)."""
+    c, t = _last_completion(a), a.decision_threshold
     return 0.5 * c / t if c < t else 0.5 + 0.5 * (c - t) / max(1 - t, 1e-9)
 
 
@@ -253,8 +256,8 @@ def _reason(terms: dict[str, float], raw: dict[str, float], masked: dict[str, np
     key = max(terms, key=lambda k: terms[k])
     if key == "success":
         said = "successful" if human and human.success else "failed"
-        last = mimo.completion[np.flatnonzero(np.isfinite(mimo.completion))[-1]]
-        return f"labelled {said} but final completion {last:.2f} (success from {mimo.decision_threshold:.2f})"
+        return (f"labelled {said} but final completion {_last_completion(mimo):.2f} (success from "
+                f"{mimo.decision_threshold:.2f})")
     values = masked["p_regress" if key == "fall" else key]
     i = _peak(values)
     if i < 0:

@@ -147,3 +147,18 @@ def test_cli_bad_input_is_one_line(folder, cache, tmp_path, capsys):
     assert rc == 1 and len(lines) == 1 and STALL.name in lines[0]
     skipped = [line for line in err.splitlines() if line.startswith("skipped")]
     assert len(skipped) == 1 and f"{DROP.name}.labels.json: 2 labelled intervals, the bag has 13" in skipped[0]
+
+
+def test_the_success_signal_reads_the_final_completion_against_the_task_threshold():
+    """A long task's success ends at completion 0.25 where its threshold is 0.14: the model calls it
+    successful, so a person's "successful" is no contradiction (under 0.5 after rescaling), and a
+    person's "failed" is; without a task threshold 0.5 decides."""
+    from arm_ros.pipeline.annotation import EpisodeAnnotation
+    from arm_ros.pipeline.queue import _final_completion
+
+    n = 4
+    a = EpisodeAnnotation("long", np.arange(n), np.ones(n, bool), np.full((n, 3), 1 / 3), np.array([0, 0.1, 0.2, 0.25]),
+                          np.zeros(n), np.zeros(n, int), np.arange(n), np.arange(n), success_threshold=0.14)
+    assert a.success and abs(1 - _final_completion(a)) < 0.5 < abs(0 - _final_completion(a))
+    plain = EpisodeAnnotation(**{**a.__dict__, "success_threshold": None})
+    assert not plain.success and _final_completion(plain) == pytest.approx(0.25)
