@@ -18,7 +18,8 @@ not complete before anything happened; such a run would make the whole curve 1).
 completion therefore no longer decides the curve. Nor does a run that completion leaves again for
 `hold` ticks or more: the task went on, so that state was not the end (a long task's stages can end
 alike: docs/training.md, "Three tasks, one checkpoint"), and a later run anchors instead. The
-live node cannot see what follows and snaps at the first held run. We chose a held run over the
+live node cannot see what follows: it reads 1 while a held run lasts and withdraws it at the first
+tick under the threshold (`RunningProgress`). We chose a held run over the
 completion-weighted estimate (a blend of 1 and the accumulated curve weighted by completion)
 because the live node can apply the same rule causally, and a run is what a person reads off the
 plot. Episodes without an anchor are scaled by the dataset's reference step count (the mean
@@ -213,11 +214,18 @@ def label_progress(labels: np.ndarray, completion: np.ndarray, ref_steps: float,
     return reconstruct(label_probs(labels), completion, ref_steps, regress_fraction, "argmax", hold=1, sizes=sizes)
 
 
-def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:
-    """The success rule: the completion probability of the last valid (non-NaN) tick >= threshold."""
+def final_completion(completion: np.ndarray) -> float | None:
+    """The completion probability of the last valid (non-NaN) tick, None without one: what the success
+    rule reads."""
     known = np.asarray(completion, dtype=np.float64)
     known = known[~np.isnan(known)]
-    return bool(len(known) and known[-1] >= threshold)
+    return float(known[-1]) if len(known) else None
+
+
+def final_state_success(completion: np.ndarray, threshold: float = 0.5) -> bool:
+    """The success rule: the completion probability of the last valid (non-NaN) tick >= threshold."""
+    final = final_completion(completion)
+    return final is not None and final >= threshold
 
 
 def _logit(p: np.ndarray | float) -> np.ndarray:

@@ -47,7 +47,7 @@ import numpy as np
 from arm_ros.core.errors import ArmError
 from arm_ros.core.labels import EpisodeLabels, candidate_paths, labels_task, load_labels
 from arm_ros.core.presets import Preset
-from arm_ros.core.progress import progress_before
+from arm_ros.core.progress import final_completion, progress_before
 from arm_ros.core.sampling import Sampling
 from arm_ros.core.tasks import TaskChoice
 from arm_ros.core.time import NS
@@ -238,9 +238,9 @@ def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: Hum
 
 
 def _last_completion(a: EpisodeAnnotation) -> float:
-    """The model's completion at the last valid tick (0 without one): what its success flag is decided on."""
-    valid = np.flatnonzero(np.isfinite(a.completion))
-    return float(a.completion[valid[-1]]) if len(valid) else 0.0
+    """The model's completion at the last valid tick (core.progress.final_completion; 0 without one)."""
+    final = final_completion(a.completion)
+    return 0.0 if final is None else final
 
 
 def _final_completion(a: EpisodeAnnotation) -> float:

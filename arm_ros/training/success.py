@@ -12,20 +12,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
 from arm_ros.core.atomic import write_json
-from arm_ros.core.progress import success_threshold
+from arm_ros.core.progress import final_completion, success_threshold
 from arm_ros.model.checkpoint import CONFIG
 from arm_ros.pipeline.engine import load_engine
 from arm_ros.training.dataset import Episode
 from arm_ros.training.evaluate import predict
-
-
-def final_completion(completion: np.ndarray) -> float | None:
-    """The completion of the last valid tick (None without one)."""
-    known = completion[~np.isnan(completion)]
-    return float(known[-1]) if len(known) else None
 
 
 def calibrate_success(checkpoint: Path, episodes: list[Episode], device: str = "cpu",
