@@ -9,12 +9,11 @@ is a statement about the last state of an episode, not about every window.
 """
 from __future__ import annotations
 
-import json
+from dataclasses import replace
 from pathlib import Path
 
-from arm_ros.core.atomic import write_json
 from arm_ros.core.progress import final_completion, success_threshold
-from arm_ros.model.checkpoint import CONFIG
+from arm_ros.model.checkpoint import load_config, save_checkpoint
 from arm_ros.pipeline.engine import load_engine
 from arm_ros.training.dataset import Episode
 from arm_ros.training.evaluate import predict
@@ -37,7 +36,9 @@ def calibrate_success(checkpoint: Path, episodes: list[Episode], device: str = "
         spans = [f"{len(v)} {kind} {min(v):.2f}-{max(v):.2f}" if v else f"no {kind}" for kind, v in
                  (("successful", s), ("failed", f))]
         lines.append(f"task {task!r}: final completion of {', '.join(spans)}: successful from {thresholds[-1]:.2f}")
-    meta = json.loads((checkpoint / CONFIG).read_text())
-    meta["config"]["task_success_thresholds"] = thresholds
-    write_json(checkpoint / CONFIG, meta)
+    # the whole checkpoint written again, as each epoch's is: one directory swap, whose temporary sits
+    # beside it where a resumed run's start-up sweeps it (resume.check_start), never a file inside it
+    _, meta = load_config(checkpoint)
+    engine.model.cfg = replace(engine.cfg, task_success_thresholds=tuple(thresholds))
+    save_checkpoint(engine.model, checkpoint, {k: v for k, v in meta.items() if k != "config"})
     return lines

@@ -88,7 +88,8 @@ def test_train_killed_and_resumed_equals_an_uninterrupted_run(bag):
     assert crash.files(bag / "ref") == ["model/config.json", "model/model.safetensors"]  # no state left over
     checkpoints = [i for i, w in enumerate(writes) if w.endswith("/model")]
     states = [i for i, w in enumerate(writes) if w.endswith(f"/model.resume/{STATE}")]
-    assert len(checkpoints) == len(states) == EPOCHS  # no held-out bags: the last epoch's is the checkpoint
+    # no held-out bags: each epoch writes the checkpoint, then the success thresholds write it once more
+    assert len(checkpoints) - 1 == len(states) == EPOCHS
 
     def reset() -> None:
         shutil.rmtree(bag / "out", ignore_errors=True)
@@ -96,7 +97,7 @@ def test_train_killed_and_resumed_equals_an_uninterrupted_run(bag):
     def check() -> list[str]:
         return crash.compare_trees(bag / "ref", bag / "out")
 
-    inside = [checkpoints[0], states[EPOCHS // 2], checkpoints[-1]]  # the first, a state, the final checkpoint
+    inside = [checkpoints[0], states[EPOCHS // 2], checkpoints[-1]]  # the first, a state, the thresholds' write
     moments = crash.plan(writes, inside, KILLS, seconds, seed=25)
     report = crash.kill_sequences(launch, _argv(bag, "out"), reset, check, moments, log, seconds, seed=25)
     print("\n".join(report.log))
