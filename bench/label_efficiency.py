@@ -108,7 +108,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="the random order's draw and every training seed")
     p.add_argument("--threads", type=int, default=1, help="torch threads per command; the two orders run side by side")
     p.add_argument("--train-flag", action="append", default=[], metavar="FLAG",
-                   help="one more `arm train` flag for every training, e.g. --train-flag=--class-balance")
+                   help="one more `arm train` flag for every training, e.g. --train-flag=--progress-input")
+    p.add_argument("--teacher-flag", action="append", default=[], metavar="FLAG",
+                   help="one more flag for the labelled-only training (the model that ranks the queue and gives the "
+                        "pseudo-labels), e.g. --teacher-flag=--class-balance; the retraining keeps the defaults")
     p.set_defaults(train_episodes=RECORD["train"][0], eval_episodes=RECORD["eval"][0], record_args=RIG, train_args=[])
     return parse_small(p, argv, SMALL)
 
@@ -193,7 +196,7 @@ def models(folder: Path, work: Path, truth_dir: Path, eval_dir: Path, human: set
     """The round's commands on `folder` (labels beside its bags) into `work`: see the module docstring."""
     cache, common = args.out / "cache", ["--cache", str(args.out / "cache"), "--threads", str(args.threads)]
     train = [*PRESET, *common, "--seed", str(args.seed), *args.train_args, *args.train_flag]
-    arm("train", str(folder), "--out", str(work / "model"), *train)
+    arm("train", str(folder), "--out", str(work / "model"), *train, *args.teacher_flag)
     queue = None
     if not last:
         arm("queue", str(folder), "--model", str(work / "model"), *PRESET, *common, "-n", "1",

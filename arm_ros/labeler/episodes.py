@@ -179,10 +179,12 @@ class LabelSession:
         """Put the episodes in `arm queue`'s order (the decoded steps kept follow their episodes)."""
         from arm_ros.pipeline.queue import order
 
-        ranked = order([e.rank for e in self.episodes])
-        old = {id(e.rank): i for i, e in enumerate(self.episodes)}
-        moved = [old[id(r)] for r in ranked]
+        ranked = order([e.rank for e in self.episodes])  # each rank as of its pick (with its novel term)
+        old = {e.bag: i for i, e in enumerate(self.episodes)}  # a bag is given once (`open` checks)
+        moved = [old[r.bag] for r in ranked]
         self.episodes = [self.episodes[i] for i in moved]
+        for episode, r in zip(self.episodes, ranked):
+            episode.rank = r
         self._steps = OrderedDict((moved.index(i), steps) for i, steps in self._steps.items())
 
     def _load(self, bag: Path, engine: Engine | None, mode: str, tasks: TaskChoice, sure: float) -> LabelEpisode:

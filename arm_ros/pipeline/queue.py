@@ -29,17 +29,24 @@ Per episode, over the intervals still to label (labelable, not labelled by a per
 - entropy, windows, causal: (mean + max) / 2 of the interval values, so both an episode the model is
             unsure of throughout and one second it cannot decide count.
 
-    score = 2 * fall + 2 * success + entropy + windows + causal        (0 .. 7)
+    score = 2 * fall + 2 * success + entropy + windows + causal + 2 * novel        (0 .. 9)
 
-The rare, decisive signals weigh double. The reason printed is the largest weighted term in words.
-Episodes a person labelled completely are `done`: `rank` puts them last (score 0), `arm queue` leaves
-them out.
+The rare, decisive signals weigh double. `novel` is what one pass cannot see alone: how unlike the
+episode is to those a person labelled and to those ahead of it in the queue. Each episode's `track`
+is its joint state at TRACK_POINTS moments evenly spread over its valid ticks (so a slower
+operator's episode lies near a faster one's), each joint over its spread in the episodes ranked;
+`order` picks greedily: the next episode is the highest score with novel = its distance to the
+nearest labelled or already picked track, over the largest such distance when the first is known
+(1 for the first pick when nothing is labelled: nothing like it is). Scored one by one, the top of the queue was a run of one
+kind (on the moved rig, 7 of the first 10 picks were misses, docs/training.md); with novel, a batch
+spans what the robot did. The reason printed is the largest weighted term in words. Episodes a
+person labelled completely are `done`: `order` puts them last (score 0), `arm queue` leaves them out.
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +65,8 @@ from arm_ros.pipeline.cache import read_encoded
 from arm_ros.pipeline.engine import Engine, _valid_runs
 
 SURE = 0.9  # every view of an interval at least this sure of one class: accepted with one key
-WEIGHTS = {"fall": 2.0, "success": 2.0, "entropy": 1.0, "windows": 1.0, "causal": 1.0}
+WEIGHTS = {"fall": 2.0, "success": 2.0, "entropy": 1.0, "windows": 1.0, "causal": 1.0, "novel": 2.0}
+TRACK_POINTS = 16  # joint states per episode's track: enough for each stage of a task to show
 BATCH = 256  # windows per forward pass
 LOG3 = math.log(3.0)
 
@@ -99,6 +107,8 @@ class EpisodeRank:
     done: bool  # a person labelled every labelable interval
     intervals: IntervalSignals
     annotation: EpisodeAnnotation
+    track: np.ndarray  # (TRACK_POINTS, D) joint states over the episode (`state_track`)
+    labelled: bool  # a person labelled at least one interval: what `order`'s novel term measures from
 
     def uncertain_first(self, labelled: Sequence[int | None] | None = None) -> list[int]:
         """The intervals with a prediction, most uncertain first (ties: in time order), leaving out
@@ -199,6 +209,14 @@ def interval_signals(engine: Engine, episode: EncodedEpisode, mimo: EpisodeAnnot
                            p[:, 0] * nan, sure_)
 
 
+def state_track(state: np.ndarray, valid: np.ndarray, points: int = TRACK_POINTS) -> np.ndarray:
+    """(points, D): the valid ticks' states interpolated at `points` moments evenly spread from the first
+    valid tick to the last, what the robot did whatever its speed."""
+    s = np.asarray(state, dtype=np.float64)[np.asarray(valid, bool)]
+    t, at = np.linspace(0.0, 1.0, len(s)), np.linspace(0.0, 1.0, points)
+    return np.stack([np.interp(at, t, s[:, j]) for j in range(s.shape[1])], axis=1)
+
+
 def _spread(values: np.ndarray) -> float:
     """(mean + max) / 2 of the finite values; 0 without any."""
     v = values[np.isfinite(values)]
@@ -234,7 +252,7 @@ def score_episode(engine: Engine, bag: Path, episode: EncodedEpisode, human: Hum
     t_s = (steps.tick_ns - steps.tick_ns[0]) / NS
     reason = "labelled by a person" if done else _reason(terms, raw, masked, mimo, t_s, human)
     return EpisodeRank(Path(bag), episode.name, 0.0 if done else sum(terms.values()), terms, reason, done,
-                       signals, mimo)
+                       signals, mimo, state_track(steps.state, steps.valid), bool(given.any()))
 
 
 def _last_completion(a: EpisodeAnnotation) -> float:
@@ -290,8 +308,51 @@ def human_labels(bag: Path, intervals: int | None = None) -> HumanLabels | None:
 
 
 def order(ranks: Sequence[EpisodeRank]) -> list[EpisodeRank]:
-    """Most informative first; episodes a person labelled completely last, in their given order."""
-    return sorted(ranks, key=lambda r: (r.done, -r.score if not r.done else 0.0))
+    """Most informative first, picked greedily with the novel term (module docstring), each rank's score,
+    terms and reason as of its pick; episodes a person labelled completely last, in their given order.
+    The scores come out non-increasing: a pick only brings the others' nearest track closer, and the
+    scale of novel stays fixed."""
+    todo = [r for r in ranks if not r.done]
+    if not todo:
+        return list(ranks)
+    tracks = np.stack([r.track for r in ranks])  # (episodes, TRACK_POINTS, D)
+    spread = tracks.std(axis=(0, 1))  # per joint, over every episode and moment: each joint in its own units
+    tracks = (tracks / np.where(spread > 1e-9, spread, 1.0)).reshape(len(ranks), -1)
+    index = {id(r): i for i, r in enumerate(ranks)}
+    left = [index[id(r)] for r in todo]
+    nearest = np.full(len(ranks), np.inf)  # distance to the nearest labelled or picked track
+    near_name = [""] * len(ranks)
+    for i, r in enumerate(ranks):
+        if r.labelled:
+            _closer(tracks, i, nearest, near_name, ranks[i].name)
+    picked, far = [], 0.0
+    while left:
+        d = nearest[left]
+        far = far or d[np.isfinite(d)].max(initial=0.0)  # fixed at its first value: the scale of novel
+        novel = np.minimum(d / far, 1.0) if far > 0 else np.where(np.isfinite(d), 0.0, 1.0)
+        value = [ranks[i].score + WEIGHTS["novel"] * v for i, v in zip(left, novel)]
+        k = int(np.argmax(value))  # the first of ties: the given order
+        i = left.pop(k)
+        picked.append(_with_novel(ranks[i], float(novel[k]), near_name[i]))
+        _closer(tracks, i, nearest, near_name, ranks[i].name)
+    return picked + [replace(r, terms={**r.terms, "novel": 0.0}) for r in ranks if r.done]
+
+
+def _closer(tracks: np.ndarray, i: int, nearest: np.ndarray, near_name: list[str], name: str) -> None:
+    """Track i is labelled or picked: every episode's nearest distance (and its name) takes it in."""
+    d = np.sqrt(((tracks - tracks[i]) ** 2).mean(1))
+    for j in np.flatnonzero(d < nearest):
+        nearest[j], near_name[j] = d[j], name
+
+
+def _with_novel(r: EpisodeRank, novel: float, near: str) -> EpisodeRank:
+    """The rank with its novel term added to the score, and as the reason where it is the largest term
+    and there is an episode it is unlike."""
+    terms = {**r.terms, "novel": WEIGHTS["novel"] * novel}
+    reason = r.reason
+    if near and terms["novel"] > max(r.terms.values()):  # no nearest: the first pick, nothing labelled
+        reason = f"unlike the episodes labelled or ahead in the queue (nearest: {near}, novel {novel:.2f})"
+    return replace(r, score=r.score + terms["novel"], terms=terms, reason=reason)
 
 
 def rank_bags(bags: Sequence[Path], engine: Engine, preset: Preset, sampling: Sampling, *,

@@ -1,5 +1,6 @@
-"""The README's "Training your own model" loop runs as written, end to end (issue 23): label 10 episodes,
-train, `arm queue` the 5 to label next, label them in the queue's order, evaluate.
+"""The README's "Training your own model" loop runs as written, end to end (issue 23): label 5 episodes,
+train, `arm queue` the 5 to label next, label them in the queue's order, retrain, pseudo-label the rest,
+train on labels and pseudo-labels, evaluate.
 
 Each command of the README's block runs in bash, exactly as printed, in a scratch folder. Its
 data/my_robot holds freshly recorded sim bags at the smallest scale (the shortest variants, success,
@@ -10,6 +11,7 @@ types the sim's truth for the episodes in the order the page lists them, then pr
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -104,10 +106,11 @@ def workspace(tmp_path_factory) -> tuple[Path, dict[str, str], Path]:
 
 def test_the_readme_loop_runs_as_written(workspace):
     work, env, truth = workspace
-    label_first, train, queue_next, label_next, evaluate = readme_loop()
+    label_first, train, queue_next, label_next, retrain, pseudo, train_final, evaluate = readme_loop()
     assert label_first.startswith("arm label ") and "--model" not in label_first
-    assert train.startswith("arm train ") and queue_next.startswith("arm queue ")
+    assert train.startswith("arm train ") and queue_next.startswith("arm queue ") and retrain == train
     assert label_next.startswith("arm label ") and "--model" in label_next and evaluate.startswith("arm eval ")
+    assert pseudo.startswith("arm annotate ") and "--emit-labels" in pseudo and train_final.startswith("arm train ")
 
     def run(command: str) -> subprocess.CompletedProcess:
         done = subprocess.run(["bash", "-c", command], cwd=work, env=env, capture_output=True, text=True,
@@ -118,7 +121,7 @@ def test_the_readme_loop_runs_as_written(workspace):
     robot = work / "data" / "my_robot"
     person = Labelling(label_first, work, env)
     listed = person.get("/api/episodes")
-    assert [e["name"] for e in listed] == [f"ep_{i:04d}" for i in range(10)], "the brace expansion's 10 bags"
+    assert [e["name"] for e in listed] == [f"ep_{i:04d}" for i in range(5)], "the brace expansion's 5 bags"
     first = [person.label(e["index"], truth)[0] for e in listed]
     person.ctrl_c()
     assert sorted(p.name for p in robot.glob("*.labels.json")) == [f"{n}.labels.json" for n in first]
@@ -142,6 +145,15 @@ def test_the_readme_loop_runs_as_written(workspace):
         assert saved.source == "human" and saved.success == true.success
         assert saved.labels.tolist() == [EpisodeLabels.UNLABELLED if v is None else v for v in sent]
         assert all(saved.labels[i] == true.labels[i] for i, t in enumerate(typed) if t), "typed: the truth"
+
+    run(retrain)
+    run(pseudo)
+    pseudo_labels = {lab.episode: lab for lab in map(load_labels, (work / "out" / "pseudo" / "labels").glob("*.labels.json"))}
+    rest = {f"ep_{i:04d}" for i in range(TRAIN_EPISODES)} - set(first) - {name for name, _, _ in second}
+    assert rest <= set(pseudo_labels) and all(pseudo_labels[n].source == "pseudo" for n in rest)
+    run(train_final)
+    teacher, final = (json.loads((work / "models" / m / "config.json").read_text()) for m in ("my_arm", "my_arm_final"))
+    assert len(teacher["train_episodes"]) == 10 < len(final["train_episodes"]), "the final model sees the rest too"
 
     report = run(evaluate).stdout
     assert re.search(rf"episodes \(successful / failed\)\s+{EVAL_EPISODES} \(", report), report

@@ -70,9 +70,32 @@ def test_a_planted_drop_ranks_above_clean_successes(ranked):
     assert drop.score == pytest.approx(sum(drop.terms.values()))
     for name in SUCCESSES:
         clean = ranks[name]
-        assert clean.score < drop.score / 3 and clean.terms["fall"] < 0.1 * WEIGHTS["fall"]
+        model_terms = clean.score - clean.terms["novel"]  # what the model's outputs say, before the batch's spread
+        assert model_terms < drop.score / 3 and clean.terms["fall"] < 0.1 * WEIGHTS["fall"]
         assert clean.intervals.sure.mean() > 0.8  # a clean success is mostly accepted with one key
     assert order.index(DROP.name) < min(order.index(n) for n in SUCCESSES)
+
+
+def test_a_batch_spans_what_the_robot_did(folder, engine, trossen, cache, tmp_path):
+    """A copy of a clean success is worth nothing once the original is queued, or once a person labelled part
+    of it: its novel term is 0 and it comes last, though the model scores the two alike. Scores come out
+    non-increasing, and the first pick (nothing labelled yet) is as novel as can be."""
+    bags = tmp_path / "bags"
+    shutil.copytree(folder, bags)
+    twin = f"{SUCCESSES[0]}_copy"
+    shutil.copytree(bags / SUCCESSES[0], bags / twin)
+    ranks, order = _rank(bags, engine, trossen, cache)
+    assert ranks[order[0]].terms["novel"] == WEIGHTS["novel"]
+    assert ranks[twin].score == pytest.approx(ranks[SUCCESSES[0]].score - ranks[SUCCESSES[0]].terms["novel"], abs=1e-6)
+    assert ranks[twin].terms["novel"] == 0 and ranks[SUCCESSES[0]].terms["novel"] > 0
+    assert order[-1] == twin
+    scores = [ranks[n].score for n in order]
+    assert scores == sorted(scores, reverse=True)
+    ticks = load_labels(bags / f"{SUCCESSES[0]}.truth.json").tick_ns
+    partial = [1] + [None] * (len(ticks) - 2)  # a person labelled one second of the original
+    write_labels(bags / f"{SUCCESSES[0]}.labels.json", SUCCESSES[0], ticks, partial, True, "human")
+    ranks, order = _rank(bags, engine, trossen, cache)
+    assert ranks[twin].terms["novel"] == 0 and order.index(twin) > order.index(SUCCESSES[1])
 
 
 def test_the_intervals_the_model_gets_wrong_come_first(ranked):
@@ -130,7 +153,7 @@ def test_cli_prints_n_lines_in_order_and_leaves_out_what_a_person_labelled(folde
     truth = load_labels(bags / f"{DROP.name}.truth.json")
     write_labels(bags / f"{DROP.name}.labels.json", DROP.name, truth.tick_ns, truth.labels.tolist(), False, "human")
     rc, lines, err = _queue(capsys, str(bags), "-n", "10", "--cache", str(cache))
-    assert rc == 0 and len(lines) == 3 and not any(DROP.name in line for line in lines)
+    assert rc == 0 and len(lines) == 3 and DROP.name not in {Path(line.split()[0]).name for line in lines}
     assert "3 of 3 episodes to label; 1 labelled by a person left out" in err
 
 

@@ -37,7 +37,7 @@ def test_the_bill_counts_opened_typed_and_accepted(tmp_path):
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("label_eff")
-    assert label_efficiency.main(["--out", str(out), "--small"]) == 0
+    assert label_efficiency.main(["--out", str(out), "--small", "--teacher-flag=--class-balance"]) == 0
     return out, json.loads((out / "results.json").read_text())
 
 
@@ -60,6 +60,10 @@ def test_rounds_label_what_each_order_asks_for(small_run):
         assert r2["pseudo"]["episodes"] == 2, "the unlabelled episodes got pseudo-labels"
         assert 0 <= r2["pseudo"]["right"] <= r2["pseudo"]["intervals"]  # none, when the tiny model is never sure
     assert (out / "label_efficiency.png").read_bytes()[:4] == b"\x89PNG"
+    for order in ("queue", "random"):  # --teacher-flag reaches the labelled-only training alone
+        train = {m: json.loads((out / order / "round2" / m / "config.json").read_text())["train"]
+                 for m in ("model", "model_pseudo")}
+        assert train["model"]["class_weights"] is not None and train["model_pseudo"]["class_weights"] is None
 
 
 @pytest.mark.slow
