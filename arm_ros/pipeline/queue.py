@@ -37,10 +37,11 @@ is its joint state at TRACK_POINTS moments evenly spread over its valid ticks (s
 operator's episode lies near a faster one's), each joint over its spread in the episodes ranked;
 `order` picks greedily: the next episode is the highest score with novel = its distance to the
 nearest labelled or already picked track, over the largest such distance when the first is known
-(1 for the first pick when nothing is labelled: nothing like it is). Scored one by one, the top of the queue was a run of one
-kind (on the moved rig, 7 of the first 10 picks were misses, docs/training.md); with novel, a batch
-spans what the robot did. The reason printed is the largest weighted term in words. Episodes a
-person labelled completely are `done`: `order` puts them last (score 0), `arm queue` leaves them out.
+(1 for the first pick when nothing is labelled: nothing like it is). Scored one by one, the top of
+the queue was a run of one kind (on the moved rig, 7 of the first 10 picks were misses,
+docs/training.md); with novel, a batch spans what the robot did. The reason printed is the largest
+weighted term in words. Episodes a person labelled completely are `done`: `order` puts them last
+(score 0), `arm queue` leaves them out.
 """
 from __future__ import annotations
 
@@ -312,19 +313,16 @@ def order(ranks: Sequence[EpisodeRank]) -> list[EpisodeRank]:
     terms and reason as of its pick; episodes a person labelled completely last, in their given order.
     The scores come out non-increasing: a pick only brings the others' nearest track closer, and the
     scale of novel stays fixed."""
-    todo = [r for r in ranks if not r.done]
-    if not todo:
+    left = [i for i, r in enumerate(ranks) if not r.done]
+    if not left:
         return list(ranks)
     tracks = np.stack([r.track for r in ranks])  # (episodes, TRACK_POINTS, D)
     spread = tracks.std(axis=(0, 1))  # per joint, over every episode and moment: each joint in its own units
     tracks = (tracks / np.where(spread > 1e-9, spread, 1.0)).reshape(len(ranks), -1)
-    index = {id(r): i for i, r in enumerate(ranks)}
-    left = [index[id(r)] for r in todo]
     nearest = np.full(len(ranks), np.inf)  # distance to the nearest labelled or picked track
-    near_name = [""] * len(ranks)
-    for i, r in enumerate(ranks):
-        if r.labelled:
-            _closer(tracks, i, nearest, near_name, ranks[i].name)
+    near = np.full(len(ranks), -1)  # and which episode that is
+    for i in (i for i, r in enumerate(ranks) if r.labelled):
+        _closer(tracks, i, nearest, near)
     picked, far = [], 0.0
     while left:
         d = nearest[left]
@@ -333,16 +331,16 @@ def order(ranks: Sequence[EpisodeRank]) -> list[EpisodeRank]:
         value = [ranks[i].score + WEIGHTS["novel"] * v for i, v in zip(left, novel)]
         k = int(np.argmax(value))  # the first of ties: the given order
         i = left.pop(k)
-        picked.append(_with_novel(ranks[i], float(novel[k]), near_name[i]))
-        _closer(tracks, i, nearest, near_name, ranks[i].name)
+        picked.append(_with_novel(ranks[i], float(novel[k]), ranks[near[i]].name if near[i] >= 0 else ""))
+        _closer(tracks, i, nearest, near)
     return picked + [replace(r, terms={**r.terms, "novel": 0.0}) for r in ranks if r.done]
 
 
-def _closer(tracks: np.ndarray, i: int, nearest: np.ndarray, near_name: list[str], name: str) -> None:
-    """Track i is labelled or picked: every episode's nearest distance (and its name) takes it in."""
+def _closer(tracks: np.ndarray, i: int, nearest: np.ndarray, near: np.ndarray) -> None:
+    """Track i is labelled or picked: every episode's nearest distance (and which track it is) takes it in."""
     d = np.sqrt(((tracks - tracks[i]) ** 2).mean(1))
-    for j in np.flatnonzero(d < nearest):
-        nearest[j], near_name[j] = d[j], name
+    closer = d < nearest
+    nearest[closer], near[closer] = d[closer], i
 
 
 def _with_novel(r: EpisodeRank, novel: float, near: str) -> EpisodeRank:
